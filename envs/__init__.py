@@ -1,0 +1,52 @@
+"""Input-driven environments in pure JAX (``shared/API.md``).
+
+>>> import jax, envs
+>>> env = envs.make("load_balance")
+>>> params = env.default_params
+>>> z = env.sample_inputs(jax.random.key(0), params)
+>>> obs, state = env.reset(jax.random.key(1), params, z)
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from typing import Any
+
+from envs.base import InputDrivenEnv
+
+# name -> (module, class, default overrides). Modules import lazily, so that `import envs`
+# stays cheap and the MJX environments load MuJoCo only when asked for.
+_REGISTRY: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "grid_world_1d": ("envs.grid_world", "GridWorld1D", {}),
+    "load_balance": ("envs.load_balance", "LoadBalance", {}),
+    "load_balance_2": (
+        "envs.load_balance",
+        "LoadBalance",
+        {"num_servers": 2, "service_rates": (1.0, 1.0), "mean_interarrival": 300.0 / 1.8},
+    ),
+    "abr": ("envs.abr", "ABR", {}),
+    "walker2d_wind": ("envs.mjx.walker2d_wind", "Walker2dWind", {}),
+    "walker2d_wind_pomdp": ("envs.mjx.walker2d_wind", "Walker2dWind", {"observe_wind": False}),
+    "halfcheetah_tiles": ("envs.mjx.halfcheetah_tiles", "HalfCheetahTiles", {}),
+    "arm7dof_tracking": ("envs.mjx.arm7dof_tracking", "Arm7DofTracking", {}),
+}
+
+
+def registered() -> list[str]:
+    """Names ``make`` accepts whose module is present in this installation."""
+    return [n for n, (mod, _, _) in _REGISTRY.items() if importlib.util.find_spec(mod) is not None]
+
+
+def make(name: str, **overrides: Any) -> InputDrivenEnv:
+    """Build a registered environment; keyword overrides replace default parameters."""
+    if name not in registered():
+        raise ValueError(f"unknown env {name!r}; registered envs: {', '.join(registered())}")
+    module, cls, defaults = _REGISTRY[name]
+    env_cls = getattr(importlib.import_module(module), cls)
+    env = env_cls(**{**defaults, **overrides})
+    env.name = name
+    return env
+
+
+__all__ = ["InputDrivenEnv", "make", "registered"]

@@ -1,0 +1,113 @@
+"""The input-driven environment interface (``shared/API.md``).
+
+An input-driven environment is a pure, stateless object in the style of gymnax: its parameters
+and state are ``flax.struct`` dataclasses (pytrees), so ``reset`` and ``step`` jit and vmap,
+including over parameters. What sets it apart from a gymnax environment is that the exogenous
+input sequence ``z`` (paper, Definition 1) is explicit data: ``sample_inputs`` draws one, and
+``reset(key, params, inputs)`` starts an episode that replays it. The same ``z`` can drive any
+number of rollouts (input repeatability, paper section 5), which is what the input-dependent
+baselines need.
+
+``step`` never auto-resets: after ``done`` it keeps returning ``done=True`` and a zero reward.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+
+PyTree = Any
+
+
+class InputDrivenEnv(abc.ABC):
+    """Base class of every environment in ``envs``.
+
+    Subclasses set ``name`` and ``discrete`` and implement the abstract methods. Everything
+    that takes ``params`` is pure and traceable; ``make_params`` and ``validate_inputs`` run on
+    the host and raise ``ValueError`` for bad values before any compiled work starts.
+    """
+
+    name: ClassVar[str]
+    discrete: ClassVar[bool]
+
+    def __init__(self, **overrides: Any):
+        self._default_params = self.make_params(**overrides)
+
+    # --- parameters and inputs -------------------------------------------------------------
+    @property
+    def default_params(self) -> PyTree:
+        """The environment's parameters, with the overrides given to ``envs.make``."""
+        return self._default_params
+
+    @abc.abstractmethod
+    def make_params(self, **overrides: Any) -> PyTree:
+        """Build validated parameters; raises ``ValueError`` naming a bad field."""
+
+    @abc.abstractmethod
+    def sample_inputs(self, key: jax.Array, params: PyTree) -> PyTree:
+        """Draw ONE exogenous input sequence (a pytree whose leading axis is time)."""
+
+    def validate_inputs(self, inputs: PyTree, params: PyTree) -> None:  # noqa: B027
+        """Check a user-given input sequence on the host; raises ``ValueError``."""
+
+    # --- dynamics ---------------------------------------------------------------------------
+    @abc.abstractmethod
+    def reset(self, key: jax.Array, params: PyTree, inputs: PyTree) -> tuple[jax.Array, PyTree]:
+        """Start an episode that replays ``inputs``; returns ``(obs, state)``."""
+
+    @abc.abstractmethod
+    def step(
+        self, key: jax.Array, state: PyTree, action: jax.Array, params: PyTree
+    ) -> tuple[jax.Array, PyTree, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """Advance one decision; returns ``(obs, state, reward, done, info)``."""
+
+    # --- sizes ------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def observation_size(self, params: PyTree) -> int:
+        """Length of the flat float32 observation vector."""
+
+    def num_actions(self, params: PyTree) -> int:
+        """Number of discrete actions (discrete environments only)."""
+        raise TypeError(f"{self.name} has a continuous action space: use action_size")
+
+    def action_size(self, params: PyTree) -> int:
+        """Dimension of the continuous action (continuous environments only)."""
+        raise TypeError(f"{self.name} has a discrete action space: use num_actions")
+
+    @abc.abstractmethod
+    def episode_length(self, params: PyTree) -> int:
+        """The most decisions an episode can take (a static int): rollouts scan this long."""
+
+    # --- what input-dependent baselines may see ----------------------------------------------
+    @abc.abstractmethod
+    def input_features(self, inputs: PyTree, params: PyTree) -> jax.Array:
+        """Per-decision features of the input sequence, ``f32[episode_length, F]``.
+
+        Row ``t`` describes the exogenous input that drives decision ``t``; a baseline that
+        sees ``z_{t:}`` reads rows ``t`` onwards (the LSTM baseline of appendix F). The policy
+        never sees these.
+        """
+
+    def input_feature_size(self, params: PyTree) -> int:
+        inputs = jax.eval_shape(lambda k: self.sample_inputs(k, params), jax.random.key(0))
+        shape = jax.eval_shape(lambda z: self.input_features(z, params), inputs).shape
+        return int(shape[-1])
+
+    def reward_scale(self, params: PyTree) -> float:
+        """A typical magnitude of one reward, so that agents can scale returns to O(1).
+
+        Only a hint for agents (``TrainConfig.reward_scale`` defaults to it); the env's own
+        rewards are never scaled.
+        """
+        return 1.0
+
+    def __repr__(self) -> str:
+        return f"envs.make({self.name!r})"
+
+
+def where_done(done: jax.Array, old: PyTree, new: PyTree) -> PyTree:
+    """Keep ``old`` where the episode had already ended (``step`` after ``done``)."""
+    return jax.tree.map(lambda o, n: jnp.where(done, o, n), old, new)

@@ -1,0 +1,93 @@
+"""Hand-written policies, in pure JAX, usable wherever a learned policy is.
+
+A policy here is a function ``policy(key, obs, state, params) -> action``: the same signature
+the rollout calls for a learned policy, so heuristics vmap, jit and replay inputs exactly like
+agents do. They may read the environment state (join-shortest-queue needs the number of jobs
+per server, which the observation does not carry).
+
+``for_env(name)`` returns ``{heuristic_name: policy}`` for a registered environment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Policy = Callable[[jax.Array, jax.Array, Any, Any], jax.Array]
+
+
+def _argmin_prefer_fast(cost: jax.Array, rates: jax.Array) -> jax.Array:
+    """Argmin of ``cost``, ties going to the faster server (then the lower index)."""
+    best = jnp.min(cost)
+    return jnp.argmax(jnp.where(cost == best, rates, -jnp.inf)).astype(jnp.int32)
+
+
+# --- load balancing ---------------------------------------------------------------------------
+def join_shortest_queue(key, obs, state, params) -> jax.Array:
+    """Fewest jobs at the server (queued plus in service)."""
+    return _argmin_prefer_fast(state.queue_length, params.service_rates)
+
+
+def least_work_left(key, obs, state, params) -> jax.Array:
+    """Least queued work, in size units."""
+    return _argmin_prefer_fast(state.work_left, params.service_rates)
+
+
+def shortest_expected_processing_time(key, obs, state, params) -> jax.Array:
+    """Earliest expected completion of the incoming job: (work left + its size) / rate.
+
+    The paper's best heuristic for heterogeneous servers: it weighs each server's backlog by
+    its speed, and counts the job's own service time so that an idle slow server does not
+    beat a fast one that is about to be free.
+    """
+    size = state.inputs.job_size[state.job]
+    return _argmin_prefer_fast(
+        (state.work_left + size) / params.service_rates, params.service_rates
+    )
+
+
+def round_robin(key, obs, state, params) -> jax.Array:
+    return (state.job % params.num_servers).astype(jnp.int32)
+
+
+def uniform_random(key, obs, state, params) -> jax.Array:
+    return jax.random.randint(key, (), 0, params.num_servers, dtype=jnp.int32)
+
+
+LOAD_BALANCE: dict[str, Policy] = {
+    "shortest_expected_processing_time": shortest_expected_processing_time,
+    "least_work_left": least_work_left,
+    "join_shortest_queue": join_shortest_queue,
+    "round_robin": round_robin,
+    "uniform_random": uniform_random,
+}
+
+
+# --- 1D grid world ----------------------------------------------------------------------------
+def always_forward(key, obs, state, params) -> jax.Array:
+    """The optimal policy of appendix A: always a = +1 (action index 1)."""
+    return jnp.int32(1)
+
+
+def coin_flip(key, obs, state, params) -> jax.Array:
+    """pi(a = +1) = 1/2: the policy at theta = 0 that appendix A analyses."""
+    return jax.random.bernoulli(key).astype(jnp.int32)
+
+
+GRID_WORLD: dict[str, Policy] = {"always_forward": always_forward, "coin_flip": coin_flip}
+
+
+def for_env(name: str) -> dict[str, Policy]:
+    """The heuristics defined for a registered environment (empty if none)."""
+    if name.startswith("load_balance"):
+        return dict(LOAD_BALANCE)
+    if name == "grid_world_1d":
+        return dict(GRID_WORLD)
+    if name == "abr":
+        from envs import abr
+
+        return dict(abr.HEURISTICS)
+    return {}

@@ -1,0 +1,301 @@
+"""Load balancing over heterogeneous servers (paper section 3 and appendix J).
+
+Jobs arrive in continuous time; each arrival is one decision: the agent sends the job to one of
+``num_servers`` FIFO servers, which serve without preemption, a job of size ``s`` taking
+``s / rate`` time units on its server. The exogenous input sequence is the list of jobs,
+``Inputs(arrival_time, job_size)``; sampling it (Poisson arrivals, Pareto sizes) is separate
+from simulating it, so recorded or hand-made job lists replay exactly.
+
+Reward of a step: minus the integral of the number of jobs in the system from this arrival to
+the next one. The step that assigns the last job drains the system, so an episode's return is
+minus the total completion time, ``-sum_j (completion_j - arrival_j)``.
+
+Observation: ``(incoming job size, work left at each server)``, work in size units.
+
+Registered as ``load_balance`` (10 servers with rates ``linspace(0.15, 1.05, 10)``, mean gap 55,
+Pareto sizes with scale 100 and shape 1.5: load 300 / 55 / 6.0, about 0.91) and
+``load_balance_2`` (the section-3 example: two servers of rate 1 and mean gap 300 / 1.8, load
+0.9).
+
+How the simulation stays exact and cheap. With FIFO and no preemption a job's completion time
+is fixed the moment it is assigned: ``c = a + (work_left + size) / rate``. So instead of keeping
+every queued job and popping completions event by event, ``step`` looks up (binary search over
+the known arrival times) the interval ``m`` between two arrivals in which the new job will
+finish, and books it there: ``completions[m, server] += 1`` and ``partial[m] += c - a_m``. The
+reward of step ``j`` is then ``-((jobs_in_system - finishing_j) * gap_j + partial[j])``: jobs
+still running at the next arrival contribute the whole gap, the others their partial time. Each
+step costs O(num_servers + log num_jobs), independent of how many jobs are queued, with no
+inner loop. Times are never accumulated: work left is kept per server relative to now, and
+every difference of arrival times is taken between neighbouring absolute times, which float32
+subtracts exactly; that keeps 100,000-job episodes accurate in float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.base import InputDrivenEnv
+
+
+@struct.dataclass
+class Inputs:
+    """One exogenous input sequence: the jobs, in arrival order.
+
+    ``arrival_time`` is absolute and non-decreasing, ``job_size`` non-negative, both of length
+    ``num_jobs``. Build from your own arrays with ``Inputs.create`` (which validates).
+    """
+
+    arrival_time: jax.Array  # f32[num_jobs]
+    job_size: jax.Array  # f32[num_jobs]
+
+    @classmethod
+    def create(cls, arrival_time: Any, job_size: Any) -> Inputs:
+        arrival_time = np.asarray(arrival_time, dtype=np.float64)
+        job_size = np.asarray(job_size, dtype=np.float64)
+        _check_inputs(arrival_time, job_size)
+        return cls(jnp.asarray(arrival_time, jnp.float32), jnp.asarray(job_size, jnp.float32))
+
+    @property
+    def num_jobs(self) -> int:
+        return int(self.arrival_time.shape[-1])
+
+
+def _check_inputs(arrival_time: np.ndarray, job_size: np.ndarray) -> None:
+    if arrival_time.ndim != 1 or job_size.ndim != 1:
+        raise ValueError(
+            f"Inputs: arrival_time and job_size must be 1-D, got shapes {arrival_time.shape} "
+            f"and {job_size.shape}"
+        )
+    if arrival_time.shape != job_size.shape:
+        raise ValueError(
+            f"Inputs: arrival_time and job_size must have the same length, got "
+            f"{arrival_time.shape[0]} and {job_size.shape[0]}"
+        )
+    if arrival_time.shape[0] < 1:
+        raise ValueError("Inputs: need at least one job")
+    for name, x in (("arrival_time", arrival_time), ("job_size", job_size)):
+        if not np.all(np.isfinite(x)):
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
+            raise ValueError(f"Inputs: {name}[{i}] is {x[i]}; values must be finite")
+    if np.any(np.diff(arrival_time) < 0):
+        i = int(np.flatnonzero(np.diff(arrival_time) < 0)[0]) + 1
+        raise ValueError(
+            f"Inputs: arrival_time must be non-decreasing, but arrival_time[{i}] = "
+            f"{arrival_time[i]} < arrival_time[{i - 1}] = {arrival_time[i - 1]}"
+        )
+    if np.any(job_size < 0):
+        i = int(np.flatnonzero(job_size < 0)[0])
+        raise ValueError(f"Inputs: job_size[{i}] = {job_size[i]} is negative; sizes must be >= 0")
+
+
+@struct.dataclass
+class LoadBalanceParams:
+    service_rates: jax.Array  # f32[num_servers], work units per time unit
+    mean_interarrival: jax.Array  # mean gap of the Poisson arrival process
+    job_size_scale: jax.Array  # Pareto scale x_m (the smallest size)
+    job_size_shape: jax.Array  # Pareto shape alpha (> 1 for a finite mean)
+    num_servers: int = struct.field(pytree_node=False, default=10)
+    num_jobs: int = struct.field(pytree_node=False, default=500)
+
+    @property
+    def mean_job_size(self) -> jax.Array:
+        a = self.job_size_shape
+        return self.job_size_scale * a / (a - 1.0)
+
+    @property
+    def load(self) -> jax.Array:
+        """Offered load: arriving work per unit time over the total service rate."""
+        return self.mean_job_size / self.mean_interarrival / jnp.sum(self.service_rates)
+
+
+@struct.dataclass
+class LoadBalanceState:
+    inputs: Inputs
+    job: jax.Array  # i32: index of the job arriving now, the decision at hand
+    work_left: jax.Array  # f32[K]: work queued at each server at arrival_time[job]
+    queue_length: jax.Array  # i32[K]: jobs at each server at arrival_time[job]
+    completions: jax.Array  # int[num_jobs, K]: jobs of server k finishing in interval m
+    partial: jax.Array  # f32[num_jobs]: sum of (completion - arrival_time[m]) over interval m
+    done: jax.Array  # bool
+
+
+def _count_dtype(num_jobs: int) -> jnp.dtype:
+    return jnp.int16 if num_jobs < 2**15 else jnp.int32
+
+
+class LoadBalance(InputDrivenEnv):
+    """``load_balance`` and ``load_balance_2``; see the module docstring."""
+
+    discrete = True
+    name = "load_balance"
+
+    def make_params(
+        self,
+        num_servers: int = 10,
+        service_rates: Any = None,
+        num_jobs: int = 500,
+        mean_interarrival: float = 55.0,
+        job_size_scale: float = 100.0,
+        job_size_shape: float = 1.5,
+    ) -> LoadBalanceParams:
+        if not isinstance(num_servers, int | np.integer) or num_servers < 1:
+            raise ValueError(f"num_servers must be an integer >= 1, got {num_servers!r}")
+        if not isinstance(num_jobs, int | np.integer) or num_jobs < 1:
+            raise ValueError(f"num_jobs must be an integer >= 1, got {num_jobs!r}")
+        if service_rates is None:
+            service_rates = np.linspace(0.15, 1.05, num_servers)
+        rates = np.asarray(service_rates, dtype=np.float64)
+        if rates.shape != (num_servers,):
+            raise ValueError(
+                f"service_rates must have one rate per server ({num_servers}), got shape "
+                f"{rates.shape}"
+            )
+        if not np.all(np.isfinite(rates)) or np.any(rates <= 0):
+            raise ValueError(f"service_rates must all be finite and > 0, got {rates.tolist()}")
+        for name, v, low in (
+            ("mean_interarrival", mean_interarrival, 0.0),
+            ("job_size_scale", job_size_scale, 0.0),
+            ("job_size_shape", job_size_shape, 1.0),
+        ):
+            if not math.isfinite(float(v)) or float(v) <= low:
+                raise ValueError(f"{name} must be finite and > {low}, got {v!r}")
+        return LoadBalanceParams(
+            service_rates=jnp.asarray(rates, jnp.float32),
+            mean_interarrival=jnp.float32(mean_interarrival),
+            job_size_scale=jnp.float32(job_size_scale),
+            job_size_shape=jnp.float32(job_size_shape),
+            num_servers=int(num_servers),
+            num_jobs=int(num_jobs),
+        )
+
+    def sample_inputs(self, key: jax.Array, params: LoadBalanceParams) -> Inputs:
+        """Poisson arrivals (exponential gaps) and Pareto(scale, shape) job sizes."""
+        k_gap, k_size = jax.random.split(key)
+        gaps = jax.random.exponential(k_gap, (params.num_jobs,)) * params.mean_interarrival
+        sizes = jax.random.pareto(k_size, params.job_size_shape, (params.num_jobs,))
+        return Inputs(jnp.cumsum(gaps), sizes * params.job_size_scale)
+
+    def validate_inputs(self, inputs: Inputs, params: LoadBalanceParams) -> None:
+        arrival, size = np.asarray(inputs.arrival_time), np.asarray(inputs.job_size)
+        _check_inputs(arrival, size)
+        if arrival.shape[0] != params.num_jobs:
+            raise ValueError(
+                f"Inputs hold {arrival.shape[0]} jobs but params.num_jobs is {params.num_jobs}; "
+                f"make the env with num_jobs={arrival.shape[0]}"
+            )
+
+    def reset(
+        self, key: jax.Array, params: LoadBalanceParams, inputs: Inputs
+    ) -> tuple[jax.Array, LoadBalanceState]:
+        chex.assert_shape([inputs.arrival_time, inputs.job_size], (params.num_jobs,))
+        k, t = params.num_servers, params.num_jobs
+        state = LoadBalanceState(
+            inputs=inputs,
+            job=jnp.int32(0),
+            work_left=jnp.zeros(k, jnp.float32),
+            queue_length=jnp.zeros(k, jnp.int32),
+            completions=jnp.zeros((t, k), _count_dtype(t)),
+            partial=jnp.zeros(t, jnp.float32),
+            done=jnp.bool_(False),
+        )
+        return self._observation(state), state
+
+    def step(
+        self,
+        key: jax.Array,
+        state: LoadBalanceState,
+        action: jax.Array,
+        params: LoadBalanceParams,
+    ) -> tuple[jax.Array, LoadBalanceState, jax.Array, jax.Array, dict[str, jax.Array]]:
+        arrival, size = state.inputs.arrival_time, state.inputs.job_size
+        last_job = params.num_jobs - 1
+        j = state.job
+        live = ~state.done
+        server = jnp.clip(action.astype(jnp.int32), 0, params.num_servers - 1)
+        is_last = j == last_job
+        now = arrival[j]
+        gap = jnp.where(is_last, 0.0, arrival[jnp.minimum(j + 1, last_job)] - now)
+
+        sojourn = (state.work_left[server] + size[j]) / params.service_rates[server]
+        m = _finishing_interval(arrival, j, sojourn, last_job)
+        completions = state.completions.at[m, server].add(live.astype(state.completions.dtype))
+        partial = state.partial.at[m].add(jnp.where(live, sojourn - (arrival[m] - now), 0.0))
+
+        queue = state.queue_length.at[server].add(1)
+        finishing = completions[j].astype(jnp.int32)
+        running_through = jnp.sum(queue - finishing)  # 0 on the last step: all jobs finish
+        reward = -(running_through * gap + partial[j])
+
+        work = state.work_left.at[server].add(size[j])
+        work = jnp.maximum(work - params.service_rates * gap, 0.0)
+        new = LoadBalanceState(
+            inputs=state.inputs,
+            job=jnp.where(live, jnp.minimum(j + 1, last_job), j),
+            work_left=jnp.where(live, jnp.where(is_last, 0.0, work), state.work_left),
+            queue_length=jnp.where(
+                live, jnp.where(is_last, 0, queue - finishing), state.queue_length
+            ),
+            completions=completions,
+            partial=partial,
+            done=state.done | is_last,
+        )
+        info = {
+            "job": j,
+            "server": server,
+            "sojourn_time": jnp.where(live, sojourn, 0.0),
+            "completion_time": jnp.where(live, now + sojourn, 0.0),
+            "jobs_in_system": jnp.where(live, jnp.sum(queue), 0),
+        }
+        return self._observation(new), new, jnp.where(live, reward, 0.0), new.done, info
+
+    def _observation(self, state: LoadBalanceState) -> jax.Array:
+        size = state.inputs.job_size[state.job]
+        return jnp.concatenate([size[None], state.work_left]).astype(jnp.float32)
+
+    def observation_size(self, params: LoadBalanceParams) -> int:
+        return params.num_servers + 1
+
+    def num_actions(self, params: LoadBalanceParams) -> int:
+        return params.num_servers
+
+    def episode_length(self, params: LoadBalanceParams) -> int:
+        return params.num_jobs
+
+    def input_features(self, inputs: Inputs, params: LoadBalanceParams) -> jax.Array:
+        """Row t: (size of job t, gap to job t+1), each over its mean; the last gap is 0."""
+        gaps = jnp.diff(inputs.arrival_time, append=inputs.arrival_time[-1:])
+        return jnp.stack(
+            [inputs.job_size / params.mean_job_size, gaps / params.mean_interarrival], axis=-1
+        )
+
+    def reward_scale(self, params: LoadBalanceParams) -> float:
+        """About one gap times the number of servers: the order of one step's reward."""
+        return float(params.mean_interarrival) * params.num_servers
+
+
+def _finishing_interval(
+    arrival: jax.Array, job: jax.Array, sojourn: jax.Array, last_job: int
+) -> jax.Array:
+    """The first ``m >= job`` with ``arrival[m + 1] - arrival[job] >= sojourn``, else last_job.
+
+    A lower-bound binary search with a static number of halvings (no data-dependent loop).
+    Differences of absolute arrival times are formed before comparing, which keeps the
+    decision exact in float32 far into long episodes.
+    """
+    now = arrival[job]
+    lo, hi = job, jnp.int32(last_job)
+    for _ in range(max(1, math.ceil(math.log2(last_job + 1)))):
+        mid = (lo + hi) // 2
+        ends_by_then = arrival[jnp.minimum(mid + 1, last_job)] - now >= sojourn
+        ends_by_then = ends_by_then | (mid == last_job)
+        searching = lo < hi
+        hi = jnp.where(searching & ends_by_then, mid, hi)
+        lo = jnp.where(searching & ~ends_by_then, mid + 1, lo)
+    return lo
