@@ -53,6 +53,14 @@ class InputDrivenEnv(abc.ABC):
     def validate_inputs(self, inputs: PyTree, params: PyTree) -> None:  # noqa: B027
         """Check a user-given input sequence on the host; raises ``ValueError``."""
 
+    def test_inputs(self, key: jax.Array, params: PyTree, num: int) -> PyTree:
+        """``num`` input sequences for testing, batched on a leading axis.
+
+        By default fresh draws from ``key`` (which training never uses); environments with a
+        held-out data set (``abr``'s test traces) override this.
+        """
+        return jax.vmap(lambda k: self.sample_inputs(k, params))(jax.random.split(key, num))
+
     # --- dynamics ---------------------------------------------------------------------------
     @abc.abstractmethod
     def reset(self, key: jax.Array, params: PyTree, inputs: PyTree) -> tuple[jax.Array, PyTree]:

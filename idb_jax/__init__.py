@@ -1,0 +1,13 @@
+"""idb-jax: input-dependent baselines for policy gradients in input-driven environments.
+
+>>> from idb_jax import TrainConfig, train, evaluate
+>>> cfg = TrainConfig(env="load_balance", algo="a2c", baseline="meta", seed=0)
+>>> result = train(cfg)
+>>> scores = evaluate(cfg, result.params, num_inputs=100)
+"""
+
+from idb_jax.config import TrainConfig
+from idb_jax.evaluate import evaluate
+from idb_jax.trainer import Trainer, TrainResult, train
+
+__all__ = ["TrainConfig", "TrainResult", "Trainer", "evaluate", "train"]

@@ -1,0 +1,185 @@
+"""``TrainConfig``: every hyperparameter of a run, validated on construction.
+
+Defaults are the paper's (appendix L) for the discrete environments: A2C, Adam at 1e-3,
+gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
+linearly from 1 to 0.001 over 10,000 iterations; the meta baseline adapts with 5 plain SGD
+steps at 1e-4 and learns at 1e-3. The dataclass is also the command line of ``train.py``
+(tyro): each field's comment is its ``--help``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    # --- what to train ---
+    env: str = "load_balance"
+    """Environment name (see envs.registered())."""
+    algo: str = "a2c"
+    """Policy-gradient algorithm: a2c, ppo or trpo."""
+    baseline: str = "state"
+    """Baseline: state (V(s)), group (leave-one-out mean over rollouts of the same input),
+    multi (N value networks for N fixed inputs), meta (MAML meta value network), lstm
+    (V(s, z_{t:}) with an LSTM over the future inputs)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the environment's default parameters, e.g. {"num_jobs": 100}."""
+    seed: int = 0
+    """Training seed (policy init, inputs, actions)."""
+    num_seeds: int = 1
+    """Train this many seeds (seed, seed+1, ...) in one vmapped program."""
+
+    # --- how much ---
+    num_iterations: int = 2000
+    """Training iterations (policy updates)."""
+    num_inputs: int = 4
+    """n: input sequences drawn per iteration."""
+    rollouts_per_input: int = 4
+    """k: rollouts replaying each input sequence (n * k rollouts per iteration)."""
+
+    # --- the policy update ---
+    gamma: float = 0.995
+    """Discount factor."""
+    learning_rate: float = 1e-3
+    """Policy learning rate (Adam)."""
+    entropy_start: float = 1.0
+    """Entropy bonus weight at iteration 0."""
+    entropy_end: float = 1e-3
+    """Entropy bonus weight after entropy_decay_iterations (linear decay)."""
+    entropy_decay_iterations: int = 10_000
+    """Iterations over which the entropy weight decays."""
+    hidden_sizes: tuple[int, ...] = (64, 32)
+    """Hidden layer sizes of the policy and value networks."""
+    reward_scale: float | None = None
+    """Rewards are divided by this before computing returns; None: the env's hint."""
+    normalize_observations: bool = True
+    """Running mean/std normalization of observations for the policy and the baselines."""
+    normalize_advantages: bool = False
+    """Scale advantages to unit standard deviation over the batch before the policy step."""
+    max_grad_norm: float | None = 10.0
+    """Clip the policy gradient's global norm (None: no clipping)."""
+
+    # --- baselines ---
+    value_learning_rate: float = 1e-3
+    """Learning rate of the state, multi and lstm value networks (Adam)."""
+    num_value_networks: int = 10
+    """multi: N, the number of fixed input sequences and value networks."""
+    inner_steps: int = 5
+    """meta: plain SGD steps of the MAML inner loop."""
+    inner_learning_rate: float = 1e-4
+    """meta: inner-loop SGD learning rate."""
+    meta_learning_rate: float = 1e-3
+    """meta: learning rate of the meta value network (Adam)."""
+    first_order: bool = False
+    """meta: first-order MAML (no second derivatives) instead of full MAML."""
+    inner_sample_steps: int | None = None
+    """meta: fit the inner loop on this many randomly chosen steps per rollout (None: all)."""
+    lstm_size: int = 32
+    """lstm: hidden size of the LSTM that reads the future input sequence."""
+
+    # --- evaluation ---
+    num_test_inputs: int = 100
+    """Unseen input sequences of the test set."""
+    test_seed: int = 12345
+    """Seed of the test inputs; training never draws from its stream."""
+    eval_every: int = 100
+    """Evaluate on the test inputs every this many iterations."""
+    eval_mode: Literal["sample", "greedy"] = "sample"
+    """Test with actions sampled from the policy or with its most likely (greedy) action."""
+
+    # --- speed ---
+    unroll: int = 1
+    """lax.scan unroll of the rollout loop (larger can be faster on CPU)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def rollouts_per_iteration(self) -> int:
+        return self.num_inputs * self.rollouts_per_input
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work."""
+    import envs  # the registry only; environments import lazily
+    from idb_jax.algos import REGISTRY as ALGOS
+    from idb_jax.baselines import REGISTRY as BASELINES
+
+    _check(
+        cfg.env in envs.registered(),
+        f"env={cfg.env!r} is not registered; choose one of: {', '.join(envs.registered())}",
+    )
+    _check(cfg.algo in ALGOS, f"algo={cfg.algo!r} is unknown; choose one of: {', '.join(ALGOS)}")
+    _check(
+        cfg.baseline in BASELINES,
+        f"baseline={cfg.baseline!r} is unknown; choose one of: {', '.join(BASELINES)}",
+    )
+    for name in ("num_iterations", "num_inputs", "rollouts_per_input", "num_seeds"):
+        value = getattr(cfg, name)
+        _check(
+            isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
+        )
+    for name in ("eval_every", "num_test_inputs", "entropy_decay_iterations", "unroll"):
+        value = getattr(cfg, name)
+        _check(
+            isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
+        )
+    _check(0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}")
+    for name in (
+        "learning_rate",
+        "value_learning_rate",
+        "meta_learning_rate",
+        "inner_learning_rate",
+    ):
+        value = getattr(cfg, name)
+        _check(value > 0, f"{name} must be > 0, got {value}")
+    _check(cfg.entropy_start >= 0 and cfg.entropy_end >= 0, "entropy weights must be >= 0")
+    _check(
+        cfg.reward_scale is None or cfg.reward_scale > 0,
+        f"reward_scale must be > 0 (or None for the env's hint), got {cfg.reward_scale}",
+    )
+    _check(
+        len(cfg.hidden_sizes) >= 1 and all(h >= 1 for h in cfg.hidden_sizes),
+        f"hidden_sizes must be non-empty positive sizes, got {cfg.hidden_sizes}",
+    )
+    if cfg.baseline == "group":
+        _check(
+            cfg.rollouts_per_input >= 2,
+            f"baseline='group' needs rollouts_per_input >= 2 (the other rollouts of the same "
+            f"input), got {cfg.rollouts_per_input}",
+        )
+    if cfg.baseline == "meta":
+        k = cfg.rollouts_per_input
+        _check(
+            k >= 2 and k % 2 == 0,
+            f"baseline='meta' adapts on one half of the k rollouts of an input and predicts the "
+            f"other (Algorithm 1), so rollouts_per_input must be even and >= 2, got {k}",
+        )
+        _check(cfg.inner_steps >= 1, f"inner_steps must be >= 1, got {cfg.inner_steps}")
+        _check(
+            cfg.inner_sample_steps is None or cfg.inner_sample_steps >= 1,
+            f"inner_sample_steps must be >= 1 or None, got {cfg.inner_sample_steps}",
+        )
+    if cfg.baseline == "multi":
+        _check(
+            cfg.num_value_networks >= 1,
+            f"baseline='multi' needs num_value_networks >= 1, got {cfg.num_value_networks}",
+        )
+        _check(
+            cfg.num_inputs <= cfg.num_value_networks,
+            f"baseline='multi' draws num_inputs={cfg.num_inputs} distinct sequences per "
+            f"iteration from num_value_networks={cfg.num_value_networks}; need num_inputs <= "
+            f"num_value_networks",
+        )
+    _check(cfg.lstm_size >= 1, f"lstm_size must be >= 1, got {cfg.lstm_size}")

@@ -1,0 +1,281 @@
+"""The compiled training step and the loop around it.
+
+One iteration, all inside one jitted function: draw ``n`` input sequences (fresh ones, or
+from the fixed pool of the multi-value baseline), roll each out ``k`` times with the current
+policy (vmapped), compute discounted returns, the baseline and the advantages, update the
+policy (the algorithm) and the baseline, and merge the new observations into the running
+normalization. ``lax.scan`` runs ``eval_every`` iterations per call and then evaluates on the
+test inputs, so the host only wakes up between chunks (for progress and logging) and the
+chunk compiles once for the whole run. Many seeds are one program: the chunk is vmapped over
+a leading seed axis of the train state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs
+from idb_jax.algos import PolicyBatch, make_algorithm
+from idb_jax.algos.a2c import normalize
+from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
+from idb_jax.config import TrainConfig
+from idb_jax.networks import make_policy
+from idb_jax.normalization import Identity, RunningStats
+from idb_jax.returns import discounted_returns
+from idb_jax.rollout import episode_returns, rollout, rollout_inputs
+
+# Independent streams for training and testing, whatever the seeds: training keys all derive
+# from fold_in(key(seed), TRAIN_STREAM), test inputs from fold_in(key(test_seed), TEST_STREAM).
+TRAIN_STREAM, TEST_STREAM = 0, 1
+
+
+@struct.dataclass
+class TrainState:
+    policy_params: Any
+    algo_state: Any
+    obs_stats: Any
+    baseline_state: Any
+    input_pool: Any  # the N fixed input sequences of the multi baseline, else None
+    iteration: jax.Array
+    key: jax.Array
+
+
+def test_key(test_seed: int) -> jax.Array:
+    return jax.random.fold_in(jax.random.key(test_seed), TEST_STREAM)
+
+
+def train_key(seed: int) -> jax.Array:
+    return jax.random.fold_in(jax.random.key(seed), TRAIN_STREAM)
+
+
+class Trainer:
+    """Pure functions of a run's configuration; ``train`` drives them."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.env = envs.make(cfg.env, **cfg.env_kwargs)
+        self.env_params = self.env.default_params
+        self.policy_net, self.dist = make_policy(self.env, self.env_params, cfg.hidden_sizes)
+        self.algo = make_algorithm(cfg, self.policy_net, self.dist)
+        self.baseline = make_baseline(cfg)
+        self.reward_scale = float(cfg.reward_scale or self.env.reward_scale(self.env_params))
+        self.spec = EnvSpec(
+            obs_size=self.env.observation_size(self.env_params),
+            input_feature_size=self.env.input_feature_size(self.env_params),
+            episode_length=self.env.episode_length(self.env_params),
+        )
+        self.steps_per_iteration = cfg.rollouts_per_iteration * self.spec.episode_length
+        self.traces = 0  # how many times the training chunk was traced (compiled)
+
+    # --- state ----------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> TrainState:
+        k_policy, k_base, k_pool, key = jax.random.split(key, 4)
+        obs = jnp.zeros((self.spec.obs_size,))
+        policy_params = self.policy_net.init(k_policy, obs)
+        n_fixed = self.baseline.num_fixed_inputs
+        pool = None if n_fixed is None else self._sample_inputs(k_pool, n_fixed)
+        stats = (
+            RunningStats.create(self.spec.obs_size)
+            if self.cfg.normalize_observations
+            else Identity()
+        )
+        return TrainState(
+            policy_params=policy_params,
+            algo_state=self.algo.init(policy_params),
+            obs_stats=stats,
+            baseline_state=self.baseline.init(k_base, self.spec),
+            input_pool=pool,
+            iteration=jnp.int32(0),
+            key=key,
+        )
+
+    def _sample_inputs(self, key: jax.Array, num: int) -> Any:
+        sample = lambda k: self.env.sample_inputs(k, self.env_params)
+        return jax.vmap(sample)(jax.random.split(key, num))
+
+    def training_inputs(self, state: TrainState, key: jax.Array) -> tuple[Any, jax.Array]:
+        """``n`` input sequences for one iteration and their index in the fixed pool."""
+        n = self.cfg.num_inputs
+        if state.input_pool is None:
+            return self._sample_inputs(key, n), jnp.zeros(n, jnp.int32)
+        pool_size = jax.tree.leaves(state.input_pool)[0].shape[0]
+        index = jax.random.choice(key, pool_size, (n,), replace=False).astype(jnp.int32)
+        return jax.tree.map(lambda x: x[index], state.input_pool), index
+
+    # --- policies -----------------------------------------------------------------------------
+    def policy(self, params: Any, obs_stats: Any, mode: str = "sample") -> Callable:
+        """The learned policy as a rollout policy ``(key, obs, env_state) -> (action, logp)``."""
+
+        def act(key, obs, env_state):
+            out = self.policy_net.apply(params, obs_stats.normalize(obs))
+            action = self.dist.sample(key, out) if mode == "sample" else self.dist.mode(out)
+            return action, self.dist.log_prob(out, action)
+
+        return act
+
+    def heuristic_policy(self, heuristic: Callable) -> Callable:
+        def act(key, obs, env_state):
+            return heuristic(key, obs, env_state, self.env_params), jnp.zeros(())
+
+        return act
+
+    # --- one iteration ----------------------------------------------------------------------
+    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        cfg = self.cfg
+        key, k_inputs, k_roll = jax.random.split(state.key, 3)
+        inputs, index = self.training_inputs(state, k_inputs)
+        behaviour = self.policy(state.policy_params, state.obs_stats)
+        traj = rollout_inputs(
+            self.env,
+            self.env_params,
+            behaviour,
+            inputs,
+            k_roll,
+            cfg.rollouts_per_input,
+            unroll=cfg.unroll,
+        )
+        obs = state.obs_stats.normalize(traj.obs)
+        returns = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))(
+            traj.reward / self.reward_scale, traj.mask, cfg.gamma
+        )
+        features = jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
+        batch = BaselineBatch(obs, returns, traj.mask, features, index)
+
+        values = self.baseline.values(state.baseline_state, batch)
+        advantage = (returns - jax.lax.stop_gradient(values)) * traj.mask
+        policy_advantage = (
+            normalize(advantage, traj.mask) if cfg.normalize_advantages else advantage
+        )
+        policy_params, algo_state, algo_metrics = self.algo.update(
+            state.policy_params,
+            state.algo_state,
+            PolicyBatch(obs, traj.action, traj.log_prob, policy_advantage, traj.mask),
+            state.iteration,
+        )
+        baseline_state, base_metrics = self.baseline.update(state.baseline_state, batch)
+
+        new_state = TrainState(
+            policy_params=policy_params,
+            algo_state=algo_state,
+            obs_stats=state.obs_stats.update(traj.obs, traj.mask),
+            baseline_state=baseline_state,
+            input_pool=state.input_pool,
+            iteration=state.iteration + 1,
+            key=key,
+        )
+        metrics = {
+            "train_return": jnp.mean(episode_returns(traj)),
+            "env_steps": jnp.sum(traj.mask),
+            "advantage_std": jnp.sqrt(jnp.sum(advantage**2) / jnp.maximum(jnp.sum(traj.mask), 1.0)),
+            **algo_metrics,
+            **base_metrics,
+        }
+        return new_state, metrics
+
+    # --- evaluation -------------------------------------------------------------------------
+    def test_inputs(self) -> Any:
+        return self.env.test_inputs(
+            test_key(self.cfg.test_seed), self.env_params, self.cfg.num_test_inputs
+        )
+
+    def evaluate_policy(self, policy: Callable, test_inputs: Any) -> jax.Array:
+        """Undiscounted return of one rollout per test input, ``[num_test_inputs]``."""
+        num = jax.tree.leaves(test_inputs)[0].shape[0]
+        keys = jax.random.split(jax.random.fold_in(test_key(self.cfg.test_seed), 1), num)
+        run = lambda z, k: rollout(self.env, self.env_params, policy, z, k, unroll=self.cfg.unroll)
+        return episode_returns(jax.vmap(run)(test_inputs, keys))
+
+    def evaluate(self, state: TrainState, test_inputs: Any) -> jax.Array:
+        policy = self.policy(state.policy_params, state.obs_stats, self.cfg.eval_mode)
+        return self.evaluate_policy(policy, test_inputs)
+
+    # --- chunks of iterations -----------------------------------------------------------------
+    def chunk(self, state: TrainState, test_inputs: Any) -> tuple[TrainState, dict, jax.Array]:
+        """``eval_every`` iterations (those past ``num_iterations`` are skipped), then a test."""
+        self.traces += 1
+        total = self.cfg.num_iterations
+
+        def body(state, _):
+            new, metrics = self.iteration(state)
+            keep = state.iteration < total
+            new = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, state)
+            return new, metrics
+
+        state, metrics = jax.lax.scan(body, state, None, length=self.cfg.eval_every)
+        return state, metrics, self.evaluate(state, test_inputs)
+
+
+class TrainResult(NamedTuple):
+    params: Any  # policy parameters and observation statistics (a leading seed axis if >1)
+    metrics: dict[str, np.ndarray]  # per iteration: [num_iterations] or [num_seeds, num_iterations]
+    evaluations: dict[str, np.ndarray]  # "iteration": [E], "test_return": [(S,) E, num_test]
+    heuristics: dict[str, np.ndarray]  # heuristic name -> test returns [num_test_inputs]
+    state: TrainState
+
+
+def seed_keys(cfg: TrainConfig) -> jax.Array:
+    return jnp.stack([train_key(cfg.seed + i) for i in range(cfg.num_seeds)])
+
+
+def evaluate_heuristics(trainer: Trainer, test_inputs: Any) -> dict[str, np.ndarray]:
+    out = {}
+    for name, h in envs.heuristics.for_env(trainer.cfg.env).items():
+        run = jax.jit(lambda z, h=h: trainer.evaluate_policy(trainer.heuristic_policy(h), z))
+        out[name] = np.asarray(run(test_inputs))
+    return out
+
+
+def train(
+    cfg: TrainConfig,
+    progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
+    trainer: Trainer | None = None,
+) -> TrainResult:
+    """Train ``cfg.num_seeds`` seeds in one program; ``progress_fn(iteration, info)`` is called
+    after every chunk of ``eval_every`` iterations with that chunk's metrics (means over the
+    chunk and the seeds) and the latest test return."""
+    import envs.heuristics  # noqa: F401  (registers envs.heuristics for evaluate_heuristics)
+
+    trainer = trainer or Trainer(cfg)
+    test_inputs = trainer.test_inputs()
+    state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
+    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)))
+    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+
+    evals = [np.asarray(evaluate(state, test_inputs))]
+    eval_iters = [0]
+    chunks = []
+    num_chunks = -(-cfg.num_iterations // cfg.eval_every)
+    for c in range(num_chunks):
+        state, metrics, test_returns = chunk(state, test_inputs)
+        metrics = jax.device_get(metrics)
+        chunks.append(metrics)
+        evals.append(np.asarray(test_returns))
+        done = min((c + 1) * cfg.eval_every, cfg.num_iterations)
+        eval_iters.append(done)
+        if progress_fn is not None:
+            summary = {k: float(np.mean(v)) for k, v in metrics.items()}
+            summary["test_return"] = float(np.mean(evals[-1]))
+            summary["env_steps"] = float(
+                np.sum(np.concatenate([m["env_steps"] for m in chunks], 1)[0])
+            )
+            progress_fn(done, summary)
+
+    metrics = {
+        k: np.concatenate([m[k] for m in chunks], axis=1)[:, : cfg.num_iterations]
+        for k in chunks[0]
+    }
+    evaluations = {"iteration": np.asarray(eval_iters), "test_return": np.stack(evals, axis=1)}
+    params = (state.policy_params, state.obs_stats)
+    if cfg.num_seeds == 1:
+        metrics = {k: v[0] for k, v in metrics.items()}
+        evaluations["test_return"] = evaluations["test_return"][0]
+        params = jax.tree.map(lambda x: x[0], params)
+    return TrainResult(
+        params, metrics, evaluations, evaluate_heuristics(trainer, test_inputs), state
+    )
