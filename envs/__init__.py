@@ -33,9 +33,16 @@ _REGISTRY: dict[str, tuple[str, str, dict[str, Any]]] = {
 }
 
 
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # a parent package (envs.mjx) is absent
+        return False
+
+
 def registered() -> list[str]:
     """Names ``make`` accepts whose module is present in this installation."""
-    return [n for n, (mod, _, _) in _REGISTRY.items() if importlib.util.find_spec(mod) is not None]
+    return [n for n, (mod, _, _) in _REGISTRY.items() if _available(mod)]
 
 
 def make(name: str, **overrides: Any) -> InputDrivenEnv:

@@ -54,7 +54,8 @@ class TrainConfig:
     hidden_sizes: tuple[int, ...] = (64, 32)
     """Hidden layer sizes of the policy and value networks."""
     reward_scale: float | None = None
-    """Rewards are divided by this before computing returns; None: the env's hint."""
+    """Rewards are divided by this before computing returns; None: the env's typical reward
+    (env.reward_scale) times the effective horizon 1 / (1 - gamma), so returns are O(1)."""
     normalize_observations: bool = True
     """Running mean/std normalization of observations for the policy and the baselines."""
     normalize_advantages: bool = False
@@ -75,8 +76,9 @@ class TrainConfig:
     """meta: learning rate of the meta value network (Adam)."""
     first_order: bool = False
     """meta: first-order MAML (no second derivatives) instead of full MAML."""
-    inner_sample_steps: int | None = None
-    """meta: fit the inner loop on this many randomly chosen steps per rollout (None: all)."""
+    inner_sample_steps: int | None = 128
+    """meta: fit the inner loop on this many randomly chosen valid steps per rollout (None: all
+    of them); the outer loss and the baseline values always use every step."""
     lstm_size: int = 32
     """lstm: hidden size of the LSTM that reads the future input sequence."""
 

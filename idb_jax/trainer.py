@@ -64,7 +64,10 @@ class Trainer:
         self.policy_net, self.dist = make_policy(self.env, self.env_params, cfg.hidden_sizes)
         self.algo = make_algorithm(cfg, self.policy_net, self.dist)
         self.baseline = make_baseline(cfg)
-        self.reward_scale = float(cfg.reward_scale or self.env.reward_scale(self.env_params))
+        horizon = 1.0 / max(1.0 - cfg.gamma, 1.0 / self.env.episode_length(self.env_params))
+        self.reward_scale = float(
+            cfg.reward_scale or self.env.reward_scale(self.env_params) * horizon
+        )
         self.spec = EnvSpec(
             obs_size=self.env.observation_size(self.env_params),
             input_feature_size=self.env.input_feature_size(self.env_params),
@@ -128,7 +131,7 @@ class Trainer:
     # --- one iteration ----------------------------------------------------------------------
     def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         cfg = self.cfg
-        key, k_inputs, k_roll = jax.random.split(state.key, 3)
+        key, k_inputs, k_roll, k_base = jax.random.split(state.key, 4)
         inputs, index = self.training_inputs(state, k_inputs)
         behaviour = self.policy(state.policy_params, state.obs_stats)
         traj = rollout_inputs(
@@ -145,9 +148,11 @@ class Trainer:
             traj.reward / self.reward_scale, traj.mask, cfg.gamma
         )
         features = jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
-        batch = BaselineBatch(obs, returns, traj.mask, features, index)
+        batch = BaselineBatch(obs, returns, traj.mask, features, index, k_base)
 
-        values = self.baseline.values(state.baseline_state, batch)
+        values, baseline_state, base_metrics = self.baseline.values_and_update(
+            state.baseline_state, batch
+        )
         advantage = (returns - jax.lax.stop_gradient(values)) * traj.mask
         policy_advantage = (
             normalize(advantage, traj.mask) if cfg.normalize_advantages else advantage
@@ -158,8 +163,6 @@ class Trainer:
             PolicyBatch(obs, traj.action, traj.log_prob, policy_advantage, traj.mask),
             state.iteration,
         )
-        baseline_state, base_metrics = self.baseline.update(state.baseline_state, batch)
-
         new_state = TrainState(
             policy_params=policy_params,
             algo_state=algo_state,

@@ -6,11 +6,26 @@ from typing import Any
 
 from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec
 from idb_jax.baselines.group import GroupBaseline
+from idb_jax.baselines.lstm import LSTMBaseline
+from idb_jax.baselines.meta import MetaBaseline
+from idb_jax.baselines.multi import MultiValueBaseline
 from idb_jax.baselines.state import StateBaseline
 
 REGISTRY = {
     "state": lambda cfg: StateBaseline(cfg.hidden_sizes, cfg.value_learning_rate),
     "group": lambda cfg: GroupBaseline(),
+    "multi": lambda cfg: MultiValueBaseline(
+        cfg.hidden_sizes, cfg.value_learning_rate, cfg.num_value_networks
+    ),
+    "meta": lambda cfg: MetaBaseline(
+        cfg.hidden_sizes,
+        cfg.meta_learning_rate,
+        cfg.inner_learning_rate,
+        cfg.inner_steps,
+        cfg.first_order,
+        cfg.inner_sample_steps,
+    ),
+    "lstm": lambda cfg: LSTMBaseline(cfg.hidden_sizes, cfg.value_learning_rate, cfg.lstm_size),
 }
 
 

@@ -28,6 +28,7 @@ class BaselineBatch(NamedTuple):
     mask: jax.Array  # [n, k, T], 1 for steps taken before the episode ended
     input_features: jax.Array  # [n, T, F], env.input_features of each input sequence
     input_index: jax.Array  # [n] int32, index into the fixed input pool (multi), else 0
+    key: jax.Array  # randomness a baseline may use (meta's subsample of steps)
 
 
 class EnvSpec(NamedTuple):
@@ -52,6 +53,18 @@ class Baseline(abc.ABC):
     def update(self, state: Any, batch: BaselineBatch) -> tuple[Any, dict[str, jax.Array]]:
         """Learn from the batch; returns the new state and scalar metrics."""
         return state, {}
+
+    def values_and_update(
+        self, state: Any, batch: BaselineBatch
+    ) -> tuple[jax.Array, Any, dict[str, jax.Array]]:
+        """``values`` (with the state before the update) and ``update`` in one call.
+
+        What the trainer calls; a baseline whose values and update share work (the MAML
+        inner loops of ``meta``) overrides it to do that work once.
+        """
+        values = self.values(state, batch)
+        state, metrics = self.update(state, batch)
+        return values, state, metrics
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:

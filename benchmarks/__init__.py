@@ -1,0 +1,1 @@
+"""Benchmarks; each script runs with no arguments and prints a table (``--json``: one JSON line)."""

@@ -1,0 +1,64 @@
+"""``lstm``: V(omega_t, z_{t:T}) with an LSTM over the future input sequence (appendix F).
+
+An LSTM runs backwards over the input features of the sequence (``env.input_features``,
+rows ``T-1`` down to ``0``), so its state at step ``t`` summarizes ``z_{t:}``; an MLP maps the
+observation concatenated with that state to the value. It is input-dependent but sees no
+rollout's actions, so it is unbiased (Theorem 1); appendix F reports that it learns too
+slowly to help much, which ``benchmarks/reproduce_load_balance.py`` lets you check.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, masked_mean
+from idb_jax.baselines.state import ValueState
+from idb_jax.networks import MLP
+
+
+class FutureInputValue(nn.Module):
+    hidden_sizes: Sequence[int]
+    lstm_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, features: jax.Array) -> jax.Array:
+        """``obs [..., T, D]`` of rollouts sharing ``features [T, F]`` -> values ``[..., T]``."""
+        rnn = nn.RNN(nn.OptimizedLSTMCell(self.lstm_size), reverse=True, keep_order=True)
+        future = rnn(features[None])[0]  # [T, lstm_size]; row t has read z_{T-1} .. z_t
+        future = jnp.broadcast_to(future, obs.shape[:-1] + future.shape[-1:])
+        return MLP(self.hidden_sizes, 1)(jnp.concatenate([obs, future], axis=-1))[..., 0]
+
+
+class LSTMBaseline(Baseline):
+    name = "lstm"
+
+    def __init__(self, hidden_sizes: Sequence[int], learning_rate: float, lstm_size: int):
+        self.net = FutureInputValue(tuple(hidden_sizes), lstm_size)
+        self.optimizer = optax.adam(learning_rate)
+
+    def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
+        obs = jnp.zeros((1, spec.episode_length, spec.obs_size))
+        features = jnp.zeros((spec.episode_length, spec.input_feature_size))
+        params = self.net.init(key, obs, features)
+        return ValueState(params, self.optimizer.init(params))
+
+    def values(self, state: ValueState, batch: BaselineBatch) -> jax.Array:
+        return jax.vmap(self.net.apply, in_axes=(None, 0, 0))(
+            state.params, batch.obs, batch.input_features
+        )
+
+    def _loss(self, params, batch: BaselineBatch):
+        v = jax.vmap(self.net.apply, in_axes=(None, 0, 0))(params, batch.obs, batch.input_features)
+        return masked_mean((v - batch.returns) ** 2, batch.mask)
+
+    def update(self, state: ValueState, batch: BaselineBatch):
+        loss, grads = jax.value_and_grad(self._loss)(state.params, batch)
+        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+        return ValueState(optax.apply_updates(state.params, updates), opt_state), {
+            "value_loss": loss
+        }

@@ -1,0 +1,1 @@
+"""Plain-Python reference simulators, slow and obviously right, to check the JAX envs against."""
