@@ -84,7 +84,7 @@ class GridWorld1D(InputDrivenEnv):
         move = 2.0 * action.astype(jnp.float32) - 1.0
         reward = jnp.where(live, move + state.inputs.z[state.t], 0.0)
         t = jnp.where(live, state.t + 1, state.t)
-        done = t >= params.horizon
+        done = state.done | (t >= params.horizon)
         new = GridWorldState(
             state.inputs, state.position + reward, jnp.minimum(t, params.horizon - 1), done
         )

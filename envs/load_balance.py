@@ -223,17 +223,18 @@ class LoadBalance(InputDrivenEnv):
         now = arrival[j]
         gap = jnp.where(is_last, 0.0, arrival[jnp.minimum(j + 1, last_job)] - now)
 
-        sojourn = (state.work_left[server] + size[j]) / params.service_rates[server]
+        chosen = jnp.arange(params.num_servers) == server  # one-hot: no scatter on [K] arrays
+        work = state.work_left + jnp.where(chosen, size[j], 0.0)
+        sojourn = jnp.sum(jnp.where(chosen, work / params.service_rates, 0.0))
         m = _finishing_interval(arrival, j, sojourn, last_job)
         completions = state.completions.at[m, server].add(live.astype(state.completions.dtype))
         partial = state.partial.at[m].add(jnp.where(live, sojourn - (arrival[m] - now), 0.0))
 
-        queue = state.queue_length.at[server].add(1)
+        queue = state.queue_length + chosen
         finishing = completions[j].astype(jnp.int32)
         running_through = jnp.sum(queue - finishing)  # 0 on the last step: all jobs finish
         reward = -(running_through * gap + partial[j])
 
-        work = state.work_left.at[server].add(size[j])
         work = jnp.maximum(work - params.service_rates * gap, 0.0)
         new = LoadBalanceState(
             inputs=state.inputs,

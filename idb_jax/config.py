@@ -89,8 +89,8 @@ class TrainConfig:
     """Seed of the test inputs; training never draws from its stream."""
     eval_every: int = 100
     """Evaluate on the test inputs every this many iterations."""
-    eval_mode: Literal["sample", "greedy"] = "sample"
-    """Test with actions sampled from the policy or with its most likely (greedy) action."""
+    eval_mode: Literal["sample", "greedy"] = "greedy"
+    """Test with the policy's most likely action (greedy) or with actions sampled from it."""
 
     # --- speed ---
     unroll: int = 1

@@ -52,7 +52,7 @@ class A2C(Algorithm):
         beta = self.entropy_weight(iteration)
         grads, metrics = jax.grad(self.loss, has_aux=True)(policy_params, batch, beta)
         updates, opt_state = self.optimizer.update(grads, opt_state, policy_params)
-        metrics = {**metrics, "entropy_weight": beta, "grad_norm": optax.global_norm(grads)}
+        metrics = {**metrics, "entropy_weight": beta, "grad_norm": optax.tree.norm(grads)}
         return optax.apply_updates(policy_params, updates), opt_state, metrics
 
 

@@ -1,0 +1,555 @@
+"""The JAX ``abr`` env against the plain-Python, float64 reference (``tests/reference/abr.py``).
+
+Both are driven with the same traces and the same actions and must agree chunk by chunk on the
+reward, buffer, rebuffering, download time, throughput, wait and wall time: on real bundled
+traces at random offsets, on hand-made traces with zero-bandwidth samples that wrap around
+within a chunk, and on a slow trace that wraps tens of thousands of times (float32 trace time).
+The heuristics are checked on hand-made states and, along whole episodes, against their Python
+versions (robustMPC against a brute-force enumeration of the plans). Run in float64 (under
+``jax.enable_x64``) the env matches the reference to ~1e-10, which separates semantics from
+float32 rounding (see ``F32``).
+
+Compiles are few: every trace is padded to the same length and every episode has the same
+number of steps, so one jitted rollout (``params`` an argument) serves all the comparisons.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import abr, heuristics
+from envs.abr import Inputs
+from tests.reference import abr as ref
+
+ENV = envs.make("abr")
+PARAMS = ENV.default_params
+N = PARAMS.num_chunks
+STEPS = N + 2  # two steps after done
+KEY = jax.random.key(0)
+COMPARED = (
+    "rebuffer_s",
+    "buffer_s",
+    "download_time_s",
+    "throughput_mbps",
+    "sleep_s",
+    "wall_time_s",
+    "bitrate_kbps",
+)
+# mostly low bitrates, so that buffers fill up to the cap as well as run dry
+ACTION_PROBS = (0.35, 0.25, 0.15, 0.1, 0.08, 0.07)
+
+
+def _rollout(params, inputs, actions):
+    obs0, state = ENV.reset(KEY, params, inputs)
+
+    def body(state, action):
+        obs, state, reward, done, info = ENV.step(KEY, state, action, params)
+        return state, (obs, reward, done, info)
+
+    return obs0, jax.lax.scan(body, state, actions)[1]
+
+
+rollout = jax.jit(_rollout)
+
+
+def _policy_rollout(params, inputs, policy):
+    obs, state = ENV.reset(KEY, params, inputs)
+
+    def body(carry, key):
+        obs, state = carry
+        action = policy(key, obs, state, params)
+        obs, state, reward, done, info = ENV.step(key, state, action, params)
+        return (obs, state), (action, reward, info)
+
+    return jax.lax.scan(body, (obs, state), jax.random.split(KEY, N))[1]
+
+
+policy_rollout = jax.jit(jax.vmap(_policy_rollout, in_axes=(None, 0, None)), static_argnums=2)
+
+
+def reference_for(inputs: Inputs, params) -> ref.ReferenceABR:
+    n = int(inputs.length)
+    return ref.ReferenceABR(
+        np.asarray(inputs.time_s, np.float64)[:n],
+        np.asarray(inputs.bandwidth_mbps, np.float64)[:n],
+        float(inputs.start_s),
+        np.asarray(params.chunk_bytes, np.float64),
+        np.asarray(params.bitrates_kbps, np.float64),
+        chunk_duration_s=float(params.chunk_duration_s),
+        buffer_cap_s=float(params.buffer_cap_s),
+        drain_quantum_s=float(params.drain_quantum_s),
+        link_rtt_s=float(params.link_rtt_s),
+        packet_payload_portion=float(params.packet_payload_portion),
+        rebuffer_penalty=float(params.rebuffer_penalty),
+        smoothness_penalty=float(params.smoothness_penalty),
+    )
+
+
+def random_actions(seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).choice(6, size=STEPS, p=ACTION_PROBS).astype(np.int32)
+
+
+# float32 trace positions carry ~1e-6 s of rounding per step, which a jump in bandwidth during a
+# download amplifies by the ratio of the rates (up to ~50 in the Norway traces): over an episode
+# times drift apart by up to ~1e-3 s. In float64 the two agree to ~1e-10.
+F32 = {"rtol": 1e-4, "atol": 5e-3}
+F64 = {"rtol": 1e-9, "atol": 1e-8}
+
+
+def check_against_reference(params, inputs: Inputs, actions: np.ndarray, tol=F32) -> dict:
+    """Run both; assert agreement chunk by chunk; return the JAX info for coverage checks."""
+    _, (obs, reward, done, info) = rollout(params, inputs, jnp.asarray(actions))
+    sim = reference_for(inputs, params)
+    expected = [sim.step(int(a)) for a in actions]
+    np.testing.assert_array_equal(np.asarray(done), [e["done"] for e in expected])
+    np.testing.assert_allclose(np.asarray(reward), [e["reward"] for e in expected], **tol)
+    for key in COMPARED:
+        np.testing.assert_allclose(
+            np.asarray(info[key])[:N], [e[key] for e in expected[:N]], err_msg=key, **tol
+        )
+    assert np.all(np.asarray(reward)[N:] == 0) and np.all(np.asarray(done)[N - 1 :])
+    np.testing.assert_array_equal(obs[N], obs[N - 1])  # nothing moves after done
+    return {k: np.asarray(v)[:N] for k, v in info.items()}
+
+
+def as_float64(tree):
+    """Float leaves to float64 (under ``jax.enable_x64``); params too, so that no constant
+    rounds to float32 (0.95 * 125000 differs from its float32 product by 1e-8)."""
+    return jax.tree.map(
+        lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        tree,
+    )
+
+
+# --- bundled data -------------------------------------------------------------------------------
+def test_bundled_data_and_split():
+    traces = abr.load_trace_dir(abr.NORWAY_TRACE_DIR)
+    assert len(traces) == 80
+    size = sum(p.stat().st_size for p in abr.DATA_DIR.rglob("*") if p.is_file())
+    assert size < 2_000_000
+    assert len(PARAMS.train_names) == 64 and len(PARAMS.test_names) == 16
+    assert not set(PARAMS.train_names) & set(PARAMS.test_names)
+    assert sorted(traces)[4::5] == list(PARAMS.test_names)
+    assert PARAMS.chunk_bytes.shape == (6, 490) and PARAMS.max_trace_len == abr.MAX_TRACE_LEN
+    t, bw = traces["norway_bus_1"]
+    i = PARAMS.train_names.index("norway_bus_1")
+    n = int(PARAMS.train_traces.length[i])
+    assert n == len(t)
+    np.testing.assert_allclose(PARAMS.train_traces.time_s[i, :n], t - t[0], rtol=1e-6)
+    np.testing.assert_allclose(PARAMS.train_traces.bandwidth_mbps[i, :n], bw, rtol=1e-6)
+    assert np.all(PARAMS.train_traces.bandwidth_mbps[i, n:] == 0)
+
+
+def test_registry_and_sizes():
+    assert isinstance(ENV, abr.ABR) and ENV.name == "abr"
+    assert set(heuristics.for_env("abr")) == {"buffer_based", "rate_based", "robust_mpc"}
+    assert ENV.num_actions(PARAMS) == 6 and ENV.episode_length(PARAMS) == 490
+    assert ENV.observation_size(PARAMS) == 25
+    assert ENV.input_feature_size(PARAMS) == 1
+    assert ENV.reward_scale(PARAMS) == pytest.approx(4.3)
+
+
+# --- the simulator against the reference --------------------------------------------------------
+@pytest.mark.parametrize(("source", "seed"), [("train", 1), ("train", 2), ("test", 3), ("test", 4)])
+def test_matches_reference_on_real_traces(source, seed):
+    inputs = ENV.sample_inputs(jax.random.key(seed), PARAMS.replace(input_source=source))
+    info = check_against_reference(PARAMS, inputs, random_actions(seed))
+    assert np.any(info["rebuffer_s"] > 0.1)
+    full = info["sleep_s"] > 0
+    np.testing.assert_allclose(info["buffer_s"][full], 40.0, atol=1e-4)  # waits until the cap
+
+
+def test_matches_reference_bare_model():
+    params = PARAMS.replace(link_rtt_s=jnp.float32(0.0), packet_payload_portion=jnp.float32(1.0))
+    inputs = ENV.sample_inputs(jax.random.key(5), params)
+    check_against_reference(params, inputs, random_actions(5))
+
+
+PENSIEVE_TICKS = PARAMS.replace(drain_quantum_s=jnp.float32(0.5))
+
+
+def test_float64_matches_reference_to_rounding():
+    """In float64 the env agrees with the reference to ~1e-10: the float32 differences of the
+    other tests are rounding, not semantics. Pensieve's 0.5 s ticks, whose ``ceil`` float32
+    rounding could flip, are checked on real traces here."""
+    slow = Inputs.from_trace([0.0, 1.0, 2.0], [0.05, 0.0, 0.1], start=2.5)
+    with jax.enable_x64(True):
+        for params, inputs, seed in (
+            (PARAMS, ENV.sample_inputs(jax.random.key(1), PARAMS), 1),
+            (PENSIEVE_TICKS, ENV.sample_inputs(jax.random.key(2), PARAMS), 2),
+            (
+                PENSIEVE_TICKS,
+                ENV.sample_inputs(jax.random.key(3), PARAMS.replace(input_source="test")),
+                3,
+            ),
+            (PARAMS, slow, 4),
+        ):
+            params, inputs = as_float64(params), as_float64(inputs)
+            info = check_against_reference(params, inputs, random_actions(seed), F64)
+            assert info["buffer_s"].dtype == np.float64
+            if float(params.drain_quantum_s) > 0:
+                full = info["sleep_s"] > 0
+                assert np.any(full)
+                np.testing.assert_allclose(info["sleep_s"][full] % 0.5, 0.0, atol=1e-9)
+
+
+HAND_MADE = {
+    # 2 Mbps, a 2 s outage, 0.5 Mbps, a 1 s outage; starting 0.3 s before the end
+    "outages_slow": ([0.0, 1.0, 3.0, 3.5], [2.0, 0.0, 0.5, 0.0], 4.2),
+    # fast enough to fill the buffer; the trace starts and ends with outages
+    "outages_fast": ([10.0, 11.0, 12.0, 12.5, 16.0], [0.0, 6.0, 0.0, 3.0, 4.0], 5.9),
+    # one sample: a constant link of period 1 s
+    "constant": ([0.0], [1.5], 0.25),
+}
+
+
+@pytest.mark.parametrize("name", list(HAND_MADE))
+@pytest.mark.parametrize("ticks", [False, True])
+def test_matches_reference_on_hand_made_traces(name, ticks):
+    time_s, bw, start = HAND_MADE[name]
+    inputs = Inputs.from_trace(time_s, bw, start=start)
+    info = check_against_reference(PENSIEVE_TICKS if ticks else PARAMS, inputs, random_actions(7))
+    if name == "outages_fast":
+        assert np.any(info["sleep_s"] > 0)
+
+
+def test_download_by_hand():
+    """One chunk over a trace with an outage, computed by hand (bare model: no RTT, payload 1).
+
+    1 Mbps = 125,000 B/s for 2 s, nothing for 3 s, 2 Mbps for 1 s (period 6 s, 500,000 B);
+    from t = 1 s the 300 kbps chunk 0 (181,801 B) gets 125,000 B by t = 2 s, waits out the
+    outage to t = 5 s, and gets the remaining 56,801 B at 250,000 B/s.
+    """
+    params = PARAMS.replace(link_rtt_s=jnp.float32(0.0), packet_payload_portion=jnp.float32(1.0))
+    inputs = Inputs.from_trace([0.0, 2.0, 5.0], [1.0, 0.0, 2.0], start=1.0)
+    actions = np.zeros(STEPS, np.int32)
+    _, (_, reward, _, info) = rollout(params, inputs, jnp.asarray(actions))
+    download = 1.0 + 3.0 + (181_801 - 125_000) / 250_000
+    assert float(info["download_time_s"][0]) == pytest.approx(download, rel=1e-6)
+    assert float(info["rebuffer_s"][0]) == pytest.approx(download, rel=1e-6)
+    assert float(info["buffer_s"][0]) == pytest.approx(4.0)
+    assert float(reward[0]) == pytest.approx(0.3 - 4.3 * download, rel=1e-6)
+
+
+def test_long_session_float32():
+    """A slow 3 s trace: chunks take minutes, the trace wraps ~10^4 times, trace time ~10^5 s."""
+    inputs = Inputs.from_trace([0.0, 1.0, 2.0], [0.05, 0.0, 0.1], start=2.5)
+    info = check_against_reference(PARAMS, inputs, random_actions(8))
+    assert info["wall_time_s"][-1] > 3e4
+
+
+# --- observation and input features -------------------------------------------------------------
+def test_observation_layout():
+    inputs = ENV.sample_inputs(jax.random.key(9), PARAMS)
+    actions = random_actions(9)
+    obs0, (obs, _, _, info) = rollout(PARAMS, inputs, jnp.asarray(actions))
+    obs, info = np.asarray(obs), {k: np.asarray(v) for k, v in info.items()}
+    assert obs0.shape == (25,) and obs0.dtype == jnp.float32
+    np.testing.assert_array_equal(obs0[:17], 0.0)  # no history, empty buffer
+    assert obs0[17] == 1.0 and obs0[18] == 0.0  # all chunks left, no last bitrate
+    chunk_mb = np.asarray(PARAMS.chunk_bytes) / 1e6
+    np.testing.assert_allclose(obs0[19:], chunk_mb[:, 0], rtol=1e-6)
+    t = 20  # the observation after chunk t
+    np.testing.assert_allclose(obs[t, :8] * 8, info["throughput_mbps"][t - 7 : t + 1], rtol=1e-5)
+    np.testing.assert_allclose(obs[t, 8:16] * 10, info["download_time_s"][t - 7 : t + 1], rtol=1e-5)
+    assert obs[t, 16] * 10 == pytest.approx(info["buffer_s"][t], rel=1e-5)
+    assert obs[t, 17] == pytest.approx((N - t - 1) / N)
+    assert obs[t, 18] == pytest.approx(abr.BITRATES_KBPS[actions[t]] / 4300)
+    np.testing.assert_allclose(obs[t, 19:], chunk_mb[:, t + 1], rtol=1e-6)
+    np.testing.assert_array_equal(obs[N - 1, 19:], 0.0)
+
+
+def test_input_features():
+    features = jax.jit(ENV.input_features)
+    for inputs in (
+        Inputs.from_trace(*HAND_MADE["outages_fast"][:2], start=HAND_MADE["outages_fast"][2]),
+        ENV.sample_inputs(jax.random.key(10), PARAMS),
+    ):
+        f = np.asarray(features(inputs, PARAMS))
+        assert f.shape == (N, 1)
+        n = int(inputs.length)
+        t, bw = np.asarray(inputs.time_s)[:n], np.asarray(inputs.bandwidth_mbps)[:n]
+        for row in (0, 1, 17, N - 1):
+            start = float(inputs.start_s) + 4.0 * row
+            expected = ref.mean_bandwidth(t, bw, start, 4.0)
+            assert f[row, 0] == pytest.approx(expected, rel=1e-4, abs=1e-4)
+
+
+# --- inputs -------------------------------------------------------------------------------------
+def test_sample_inputs_sources():
+    for source, bank in (("train", PARAMS.train_traces), ("test", PARAMS.test_traces)):
+        params = PARAMS.replace(input_source=source)
+        for seed in range(3):
+            z = ENV.sample_inputs(jax.random.key(seed), params)
+            ENV.validate_inputs(z, params)
+            assert z.time_s.shape == (PARAMS.max_trace_len,)
+            rows = np.flatnonzero(np.all(np.asarray(bank.bandwidth_mbps) == z.bandwidth_mbps, 1))
+            assert rows.size >= 1
+            n = int(z.length)
+            assert 0 <= float(z.start_s) < float(z.time_s[n - 1]) + 1.0
+    batch = ENV.test_traces(PARAMS)
+    assert batch.time_s.shape == (16, PARAMS.max_trace_len) and np.all(batch.start_s == 0)
+    drawn = ENV.test_inputs(jax.random.key(0), PARAMS, 5)
+    assert drawn.time_s.shape == (5, PARAMS.max_trace_len)
+    with pytest.raises(ValueError, match="num must be >= 1"):
+        ENV.test_inputs(jax.random.key(0), PARAMS, 0)
+
+
+def test_synthetic_inputs():
+    params = PARAMS.replace(input_source="synthetic")
+    z = jax.jit(jax.vmap(ENV.sample_inputs, in_axes=(0, None)))(
+        jax.random.split(jax.random.key(11), 32), params
+    )
+    assert z.time_s.shape == (32, PARAMS.max_trace_len)
+    one = jax.tree.map(lambda x: x[0], z)
+    ENV.validate_inputs(one, params)
+    traces = abr.load_trace_dir(abr.NORWAY_TRACE_DIR)
+    windows = np.concatenate([abr._window_means(*traces[n], 1.0) for n in PARAMS.train_names])
+    bw = np.asarray(z.bandwidth_mbps)
+    assert bw.mean() == pytest.approx(windows.mean(), rel=0.15)
+    log_bw = np.log(bw)
+    lag1 = np.mean([np.corrcoef(x[:-1], x[1:])[0, 1] for x in log_bw])
+    assert lag1 > 0.7  # bandwidth persists from one second to the next, as in the real traces
+    check_against_reference(PARAMS, one, random_actions(11))
+
+
+def test_from_trace_validation():
+    with pytest.raises(ValueError, match="no positive"):
+        Inputs.from_trace([0.0, 1.0, 2.0], [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Inputs.from_trace([0.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match=r"bandwidth_mbps\[1\].*negative"):
+        Inputs.from_trace([0.0, 1.0], [1.0, -1.0])
+    with pytest.raises(ValueError, match="same length"):
+        Inputs.from_trace([0.0, 1.0], [1.0])
+    with pytest.raises(ValueError, match="max_len"):
+        Inputs.from_trace(np.arange(10.0), np.ones(10), max_len=8)
+    with pytest.raises(ValueError, match="finite"):
+        Inputs.from_trace([0.0, np.nan], [1.0, 1.0])
+    z = Inputs.from_trace([5.0, 6.0], [1.0, 0.0], start=7.5)  # start wraps: period 2 s
+    assert float(z.start_s) == pytest.approx(1.5) and float(z.time_s[0]) == 0.0
+    ENV.validate_inputs(z, PARAMS)
+    with pytest.raises(ValueError, match="no positive"):
+        ENV.validate_inputs(z.replace(bandwidth_mbps=jnp.zeros_like(z.bandwidth_mbps)), PARAMS)
+    with pytest.raises(ValueError, match="start_s"):
+        ENV.validate_inputs(z.replace(start_s=jnp.float32(3.0)), PARAMS)
+
+
+def test_trace_files(tmp_path):
+    good = tmp_path / "traces"
+    good.mkdir()
+    (good / "a").write_text("0.0\t1.5\n0.5  2.0\n\n1.25 0\n")
+    (good / "b").write_text("0 3\n1 4\n")
+    (good / ".hidden").write_text("not a trace")
+    t, bw = abr.load_trace(good / "a")
+    np.testing.assert_array_equal(t, [0.0, 0.5, 1.25])
+    np.testing.assert_array_equal(bw, [1.5, 2.0, 0.0])
+    t, bw = abr.load_trace(abr.NORWAY_TRACE_DIR / "norway_ferry_2")
+    np.testing.assert_array_equal(
+        np.stack([t, bw], 1), np.loadtxt(abr.NORWAY_TRACE_DIR / "norway_ferry_2")
+    )
+
+    env = envs.make("abr", trace_dir=good)
+    p = env.default_params
+    assert p.train_names == ("a", "b") == p.test_names  # fewer than 5: no trace held out
+    ENV.validate_inputs(env.sample_inputs(jax.random.key(0), p), p)
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "x").write_text("0.0 1.0\n1.0 2.0\n2.0 abc\n")
+    with pytest.raises(ValueError, match=r"x, line 3: .*'2.0 abc'"):
+        abr.load_trace(bad / "x")
+    (bad / "x").write_text("0.0 1.0\n1.0 2.0 3.0\n")
+    with pytest.raises(ValueError, match="line 2"):
+        envs.make("abr", trace_dir=bad)
+    (bad / "x").write_text("0.0 0.0\n1.0 0.0\n")
+    with pytest.raises(ValueError, match="x: trace: bandwidth_mbps has no positive sample"):
+        abr.load_trace(bad / "x")
+    with pytest.raises(ValueError, match="nowhere"):
+        envs.make("abr", trace_dir=tmp_path / "nowhere")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no trace files"):
+        envs.make("abr", trace_dir=empty)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("input_source", "fcc"),
+        ("num_chunks", 0),
+        ("num_chunks", 491),
+        ("buffer_cap_s", 0.0),
+        ("packet_payload_portion", 1.5),
+        ("link_rtt_s", -0.1),
+        ("drain_quantum_s", 50.0),
+        ("max_trace_len", 100),
+    ],
+)
+def test_params_validation(field, value):
+    with pytest.raises(ValueError, match=field):
+        envs.make("abr", **{field: value})
+
+
+# --- heuristics ---------------------------------------------------------------------------------
+def hand_state(buffer_s=0.0, chunk=0, throughputs=(), last_bitrate=0):
+    """A state with the given buffer, chunk index, throughput history (oldest first) and last
+    bitrate; the trace is irrelevant to the heuristics."""
+    _, state = ENV.reset(KEY, PARAMS, Inputs.from_trace([0.0], [1.0]))
+    history = np.zeros(abr.THROUGHPUT_MEMORY, np.float32)
+    recent = np.asarray(throughputs, np.float32)[-abr.THROUGHPUT_MEMORY :]
+    if recent.size:
+        history[-recent.size :] = recent
+    return state.replace(
+        buffer_s=jnp.float32(buffer_s),
+        chunk=jnp.int32(chunk),
+        throughput_mbps=jnp.asarray(history),
+        last_bitrate=jnp.int32(last_bitrate),
+    )
+
+
+def decide(policy, states):
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    obs = jnp.zeros((len(states), ENV.observation_size(PARAMS)))
+    run = jax.vmap(policy, in_axes=(None, 0, 0, None))
+    return np.asarray(jax.jit(run)(KEY, obs, batch, PARAMS)).tolist()
+
+
+def test_buffer_based_by_hand():
+    buffers = [0.0, 4.9, 5.0, 7.5, 14.9, 15.0, 30.0, 40.0]
+    got = decide(
+        abr.buffer_based, [hand_state(buffer_s=b, chunk=3, throughputs=[1.0]) for b in buffers]
+    )
+    assert got == [0, 0, 0, 1, 4, 5, 5, 5]
+
+
+def test_rate_based_by_hand():
+    cases = [
+        ((), 0),  # no chunk yet: the lowest
+        ((1.0, 2.0, 4.0, 4.0, 4.0), 3),  # harmonic mean 5 / 2.25 = 2.22: 1850 kbps
+        ((9.0, 9.0, 1.0, 2.0, 4.0, 4.0, 4.0), 3),  # only the last 5 count
+        ((1.0, 1.0), 1),  # 1 Mbps: 750 kbps
+        ((0.1,), 0),  # below the lowest bitrate: the lowest
+        ((10.0,) * 5, 5),
+    ]
+    states = [hand_state(chunk=len(t), throughputs=t) for t, _ in cases]
+    assert decide(abr.rate_based, states) == [e for _, e in cases]
+
+
+mpc_details = jax.jit(
+    lambda state, params: (
+        abr.robust_mpc_throughput(state),
+        abr.mpc_plan_values(state, params, abr.robust_mpc_throughput(state)),
+        abr.robust_mpc(KEY, None, state, params),
+    )
+)
+
+
+def check_mpc_decision(action: int, sim: ref.ReferenceABR) -> None:
+    """The JAX choice is the brute-force one, or starts a plan worth the same up to 1e-4."""
+    expected, values = ref.robust_mpc(sim)
+    if action != expected:
+        best = max(values.values())
+        mine = max(v for plan, v in values.items() if plan[0] == action)
+        assert mine >= best - 1e-4 * (1 + abs(best)), (action, expected, mine, best)
+
+
+@pytest.mark.parametrize(
+    ("buffer_s", "chunk", "throughputs", "last"),
+    [
+        (6.0, 3, (2.0, 1.0, 3.0), 2),
+        (2.0, 1, (1.5,), 0),
+        (20.0, 12, (0.7, 4.1, 3.3, 2.2, 1.1, 0.9, 2.7, 3.8, 1.6, 2.4, 0.8, 2.0), 4),
+        (39.0, 40, (4.0, 5.0, 6.0, 5.5, 4.5, 5.0, 6.5, 7.0, 5.0, 6.0), 3),
+        (10.0, N - 2, (3.0, 2.5, 1.0, 0.5, 2.0, 1.5, 1.2, 2.2, 1.8, 1.1), 1),  # horizon 2
+    ],
+)
+def test_robust_mpc_brute_force(buffer_s, chunk, throughputs, last):
+    state = hand_state(buffer_s, chunk, throughputs, last)
+    prediction, values, action = mpc_details(state, PARAMS)
+    sim = reference_for(Inputs.from_trace([0.0], [1.0]), PARAMS)
+    sim.buffer, sim.chunk, sim.last_bitrate = buffer_s, chunk, last
+    sim.throughputs = [float(np.float32(x)) for x in throughputs]
+    assert float(prediction) == pytest.approx(ref.robust_mpc_throughput(sim.throughputs), rel=1e-5)
+    expected = ref.mpc_plan_values(sim, float(prediction))
+    steps = len(next(iter(expected)))
+    plans = abr._plans(6, abr.MPC_HORIZON)
+    np.testing.assert_allclose(
+        np.asarray(values), [expected[tuple(p[:steps])] for p in plans], rtol=1e-5, atol=1e-4
+    )
+    check_mpc_decision(int(action), sim)
+
+
+def test_robust_mpc_first_chunk():
+    assert decide(abr.robust_mpc, [hand_state(buffer_s=0.0, chunk=0)]) == [0]
+
+
+@pytest.fixture(scope="module")
+def heuristic_runs():
+    """Every heuristic over the 16 test traces, vmapped."""
+    inputs = ENV.test_traces(PARAMS)
+    return inputs, {
+        name: policy_rollout(PARAMS, inputs, policy) for name, policy in abr.HEURISTICS.items()
+    }
+
+
+def test_heuristics_vmapped(heuristic_runs):
+    _, runs = heuristic_runs
+    returns = {}
+    for name, (actions, rewards, _) in runs.items():
+        assert actions.shape == (16, N) and rewards.shape == (16, N)
+        assert np.all((np.asarray(actions) >= 0) & (np.asarray(actions) < 6))
+        returns[name] = float(np.mean(np.sum(rewards, axis=1)))
+    assert returns["robust_mpc"] > max(returns["buffer_based"], returns["rate_based"]), returns
+
+
+@pytest.mark.parametrize("trace", [0, 7])
+def test_heuristics_match_reference_along_episodes(heuristic_runs, trace):
+    inputs, runs = heuristic_runs
+    one = jax.tree.map(lambda x: x[trace], inputs)
+    boundaries = 5.0 + 10.0 * np.arange(6) / 5
+    ladder = np.asarray(abr.BITRATES_KBPS) / 1000
+    for name, (actions, rewards, _) in runs.items():
+        actions, rewards = np.asarray(actions[trace]), np.asarray(rewards[trace])
+        sim = reference_for(one, PARAMS)
+        mpc_checks = set(range(0, N, 37)) | {1, 2, 3, N - 3, N - 1}
+        for t, a in enumerate(actions.tolist()):
+            if name == "buffer_based":
+                if np.min(np.abs(sim.buffer - boundaries)) > 1e-3:
+                    assert a == ref.buffer_based(sim), (t, sim.buffer)
+            elif name == "rate_based":
+                estimate = ref.harmonic_mean(sim.throughputs[-5:]) if sim.throughputs else 0.0
+                if np.min(np.abs(estimate - ladder)) > 1e-4 * estimate:
+                    assert a == ref.rate_based(sim), (t, estimate)
+            elif t in mpc_checks:
+                check_mpc_decision(a, sim)
+            out = sim.step(a)
+            assert rewards[t] == pytest.approx(out["reward"], rel=F32["rtol"], abs=F32["atol"])
+
+
+# --- batching -------------------------------------------------------------------------------------
+def test_jit_vmap_over_inputs():
+    inputs = jax.tree.map(
+        lambda *x: jnp.stack(x),
+        ENV.sample_inputs(jax.random.key(12), PARAMS),
+        ENV.sample_inputs(jax.random.key(13), PARAMS.replace(input_source="synthetic")),
+        Inputs.from_trace(*HAND_MADE["outages_slow"][:2], start=1.0),
+        jax.tree.map(lambda x: x[3], ENV.test_traces(PARAMS)),
+    )
+    actions = jnp.asarray(np.stack([random_actions(s) for s in range(4)]))
+    batched = jax.jit(jax.vmap(_rollout, in_axes=(None, 0, 0)))
+    obs0, (obs, reward, done, info) = batched(PARAMS, inputs, actions)
+    assert obs.shape == (4, STEPS, 25) and reward.shape == (4, STEPS)
+    assert bool(jnp.all(done[:, N - 1 :])) and not bool(jnp.any(done[:, : N - 1]))
+    for i in (0, 2):
+        one = jax.tree.map(lambda x, i=i: x[i], inputs)
+        _, (_, reward_i, _, info_i) = rollout(PARAMS, one, actions[i])
+        np.testing.assert_allclose(reward[i], reward_i, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(info["wall_time_s"][i], info_i["wall_time_s"], rtol=1e-5)
+    assert math.isfinite(float(jnp.sum(reward)))

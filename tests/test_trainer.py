@@ -1,0 +1,86 @@
+"""The compiled training loop: compiles once, is deterministic, vmaps seeds, learns."""
+
+import jax
+import numpy as np
+import pytest
+
+from idb_jax import TrainConfig, Trainer, evaluate, train
+from tests.conftest import TINY_ENVS, tiny_config
+
+
+def test_the_training_chunk_compiles_once():
+    cfg = tiny_config(num_iterations=8, eval_every=2)
+    trainer = Trainer(cfg)
+    result = train(cfg, trainer=trainer)
+    assert trainer.traces == 1  # 4 chunks, one trace: no retracing per iteration
+    assert result.metrics["train_return"].shape == (8,)
+    assert result.evaluations["iteration"].tolist() == [0, 2, 4, 6, 8]
+
+
+def test_a_partial_last_chunk_stops_at_num_iterations():
+    cfg = tiny_config(num_iterations=5, eval_every=2)
+    result = train(cfg)
+    assert result.metrics["train_return"].shape == (5,)
+    assert int(result.state.iteration[0]) == 5
+    assert result.evaluations["iteration"].tolist() == [0, 2, 4, 5]
+
+
+def test_same_config_and_seed_give_identical_metrics():
+    cfg = tiny_config(baseline="meta")
+    a, b = train(cfg), train(cfg)
+    for k in a.metrics:
+        np.testing.assert_array_equal(a.metrics[k], b.metrics[k], err_msg=k)
+    np.testing.assert_array_equal(a.evaluations["test_return"], b.evaluations["test_return"])
+
+
+def test_many_seeds_in_one_program():
+    cfg = tiny_config(num_seeds=3)
+    result = train(cfg)
+    assert result.metrics["train_return"].shape == (3, 4)
+    assert result.evaluations["test_return"].shape == (3, 3, 4)
+    assert len(np.unique(result.metrics["train_return"][:, 0])) == 3  # seeds differ
+
+
+@pytest.mark.parametrize("env", sorted(TINY_ENVS))
+@pytest.mark.parametrize("baseline", ["state", "group", "multi", "meta", "lstm"])
+def test_every_baseline_trains_on_every_discrete_env_without_nan(env, baseline):
+    result = train(tiny_config(env, baseline=baseline, num_iterations=2, eval_every=2))
+    for name, values in result.metrics.items():
+        assert np.all(np.isfinite(values)), name
+    assert np.all(np.isfinite(result.evaluations["test_return"]))
+
+
+def test_evaluate_scores_policy_and_heuristics_on_the_same_test_inputs():
+    cfg = tiny_config("load_balance")
+    result = train(cfg)
+    scores = evaluate(cfg, result.params, num_inputs=5)
+    assert set(scores) >= {"policy", "shortest_expected_processing_time", "uniform_random"}
+    assert all(len(s["returns"]) == 5 for s in scores.values())
+    assert scores["shortest_expected_processing_time"]["mean"] > scores["uniform_random"]["mean"]
+
+
+def test_test_inputs_come_from_a_stream_training_never_uses():
+    cfg = tiny_config("load_balance", seed=12345, test_seed=12345)
+    trainer = Trainer(cfg)
+    test = trainer.test_inputs()
+    state = jax.jit(trainer.init)(jax.random.key(0))
+    train_inputs, _ = trainer.training_inputs(state, jax.random.split(state.key)[0])
+    assert not np.isin(np.asarray(train_inputs.job_size), np.asarray(test.job_size)).any()
+
+
+def test_learning_smoke_a2c_beats_uniform_random_on_load_balance_2():
+    """Fails when learning is broken: about 30 s on a 2-core CPU."""
+    cfg = TrainConfig(
+        env="load_balance_2",
+        env_kwargs={"num_jobs": 100},
+        num_iterations=300,
+        eval_every=150,
+        num_test_inputs=50,
+        entropy_decay_iterations=300,
+    )
+    result = train(cfg)
+    learned = result.evaluations["test_return"][-1].mean()
+    untrained = result.evaluations["test_return"][0].mean()
+    random = result.heuristics["uniform_random"].mean()
+    # returns are negative total completion times: 20 % less waiting than random is "clearly"
+    assert learned > 0.8 * random and learned > 0.8 * untrained, (learned, random, untrained)
