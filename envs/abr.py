@@ -59,7 +59,8 @@ folder of fewer than 5 traces serves all of them as both). ``input_source`` says
 ``sample_inputs`` draws: ``"train"`` (a training trace, uniformly, from a uniform offset),
 ``"test"`` (the same from the test set) or ``"synthetic"`` (a fresh trace of ``max_trace_len``
 one-second samples from a Markov-modulated model fit to the training traces; see
-``fit_synthetic``), for unlimited training inputs. ``test_traces(params)`` gives the test set, ``test_inputs(key, params, num)`` draws from it.
+``fit_synthetic``), for unlimited training inputs. ``test_traces(params)`` gives the test set,
+``test_inputs(key, params, num)`` draws from it.
 
 Trace banks live in ``params`` (``train_traces`` and ``test_traces``, batched ``Inputs`` padded
 to ``max_trace_len``, 512 by default, about 0.3 MB for the Norway set): ``sample_inputs`` stays
