@@ -43,6 +43,8 @@ class TrainConfig:
     # --- the policy update ---
     gamma: float = 0.995
     """Discount factor."""
+    gae_lambda: float = 1.0
+    """GAE lambda of the advantages; 1: G_t - b_t, the paper's setting (GAE off)."""
     learning_rate: float = 1e-3
     """Policy learning rate (Adam)."""
     entropy_start: float = 1.0
@@ -63,6 +65,24 @@ class TrainConfig:
     max_grad_norm: float | None = 10.0
     """Clip the policy gradient's global norm (None: no clipping)."""
 
+    # --- ppo and trpo ---
+    ppo_clip: float = 0.2
+    """ppo: clip the probability ratio to [1 - ppo_clip, 1 + ppo_clip]."""
+    ppo_epochs: int = 4
+    """ppo: passes over each batch."""
+    ppo_minibatches: int = 4
+    """ppo: minibatches per pass (each gets an equal share of the valid steps)."""
+    trpo_max_kl: float = 0.01
+    """trpo: trust region, the bound on the mean KL(pi_old || pi_new) of a step."""
+    trpo_cg_iterations: int = 10
+    """trpo: conjugate-gradient iterations for the natural-gradient direction."""
+    trpo_cg_damping: float = 0.1
+    """trpo: damping added to the Fisher-vector products."""
+    trpo_backtrack_steps: int = 10
+    """trpo: line-search tries, each shrinking the step by trpo_backtrack_ratio."""
+    trpo_backtrack_ratio: float = 0.5
+    """trpo: line-search shrink factor, in (0, 1)."""
+
     # --- baselines ---
     value_learning_rate: float = 1e-3
     """Learning rate of the state, multi and lstm value networks (Adam)."""
@@ -70,10 +90,17 @@ class TrainConfig:
     """multi: N, the number of fixed input sequences and value networks."""
     inner_steps: int = 5
     """meta: plain SGD steps of the MAML inner loop."""
-    inner_learning_rate: float = 1e-4
-    """meta: inner-loop SGD learning rate."""
+    inner_learning_rate: float = 1e-2
+    """meta: inner-loop SGD learning rate on the mean squared error. The paper's 1e-4 goes
+    with a loss summed over all steps of its own feature scale; on our normalized observations
+    summed-loss SGD at 1e-4 diverges in the first inner step and mean-loss SGD at 1e-4 does not
+    adapt at all, while 1e-2 adapts stably (0.1 diverges)."""
     meta_learning_rate: float = 1e-3
     """meta: learning rate of the meta value network (Adam)."""
+    inner_max_grad_norm: float | None = 10.0
+    """meta: clip each inner SGD step's gradient to this global norm (None: no clipping).
+    Pareto job sizes give rare returns hundreds of times the typical one; unclipped, one such
+    batch makes the inner loop diverge."""
     first_order: bool = False
     """meta: first-order MAML (no second derivatives) instead of full MAML."""
     inner_sample_steps: int | None = 128
@@ -132,12 +159,29 @@ def validate(cfg: TrainConfig) -> None:
         _check(
             isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
         )
-    for name in ("eval_every", "num_test_inputs", "entropy_decay_iterations", "unroll"):
+    for name in (
+        "eval_every",
+        "num_test_inputs",
+        "entropy_decay_iterations",
+        "unroll",
+        "ppo_epochs",
+        "ppo_minibatches",
+        "trpo_cg_iterations",
+        "trpo_backtrack_steps",
+    ):
         value = getattr(cfg, name)
         _check(
             isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
         )
     _check(0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}")
+    _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
+    _check(cfg.ppo_clip > 0, f"ppo_clip must be > 0, got {cfg.ppo_clip}")
+    _check(cfg.trpo_max_kl > 0, f"trpo_max_kl must be > 0, got {cfg.trpo_max_kl}")
+    _check(cfg.trpo_cg_damping >= 0, f"trpo_cg_damping must be >= 0, got {cfg.trpo_cg_damping}")
+    _check(
+        0.0 < cfg.trpo_backtrack_ratio < 1.0,
+        f"trpo_backtrack_ratio must be in (0, 1), got {cfg.trpo_backtrack_ratio}",
+    )
     for name in (
         "learning_rate",
         "value_learning_rate",
@@ -169,6 +213,10 @@ def validate(cfg: TrainConfig) -> None:
             f"other (Algorithm 1), so rollouts_per_input must be even and >= 2, got {k}",
         )
         _check(cfg.inner_steps >= 1, f"inner_steps must be >= 1, got {cfg.inner_steps}")
+        _check(
+            cfg.inner_max_grad_norm is None or cfg.inner_max_grad_norm > 0,
+            f"inner_max_grad_norm must be > 0 or None, got {cfg.inner_max_grad_norm}",
+        )
         _check(
             cfg.inner_sample_steps is None or cfg.inner_sample_steps >= 1,
             f"inner_sample_steps must be >= 1 or None, got {cfg.inner_sample_steps}",

@@ -27,8 +27,8 @@ from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
 from idb_jax.config import TrainConfig
 from idb_jax.networks import make_policy
 from idb_jax.normalization import Identity, RunningStats
-from idb_jax.returns import discounted_returns
-from idb_jax.rollout import episode_returns, rollout, rollout_inputs
+from idb_jax.returns import discounted_returns, gae
+from idb_jax.rollout import Trajectory, episode_returns, rollout, rollout_inputs
 
 # Independent streams for training and testing, whatever the seeds: training keys all derive
 # from fold_in(key(seed), TRAIN_STREAM), test inputs from fold_in(key(test_seed), TEST_STREAM).
@@ -78,7 +78,7 @@ class Trainer:
 
     # --- state ----------------------------------------------------------------------------
     def init(self, key: jax.Array) -> TrainState:
-        k_policy, k_base, k_pool, key = jax.random.split(key, 4)
+        k_policy, k_base, k_pool, k_warm, key = jax.random.split(key, 5)
         obs = jnp.zeros((self.spec.obs_size,))
         policy_params = self.policy_net.init(k_policy, obs)
         n_fixed = self.baseline.num_fixed_inputs
@@ -88,7 +88,7 @@ class Trainer:
             if self.cfg.normalize_observations
             else Identity()
         )
-        return TrainState(
+        state = TrainState(
             policy_params=policy_params,
             algo_state=self.algo.init(policy_params),
             obs_stats=stats,
@@ -97,6 +97,13 @@ class Trainer:
             iteration=jnp.int32(0),
             key=key,
         )
+        if self.cfg.normalize_observations:
+            # Start the statistics from one batch of the initial policy, so that the first
+            # iteration does not feed raw observations (job sizes in the hundreds) to the
+            # networks.
+            traj, _ = self.collect(state, k_warm)
+            state = state.replace(obs_stats=stats.update(traj.obs, traj.mask))
+        return state
 
     def _sample_inputs(self, key: jax.Array, num: int) -> Any:
         sample = lambda k: self.env.sample_inputs(k, self.env_params)
@@ -129,9 +136,11 @@ class Trainer:
         return act
 
     # --- one iteration ----------------------------------------------------------------------
-    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+    def collect(self, state: TrainState, key: jax.Array) -> tuple[Trajectory, BaselineBatch]:
+        """Roll out ``n`` input sequences ``k`` times each with the current policy; the
+        trajectories and what a baseline sees of them."""
         cfg = self.cfg
-        key, k_inputs, k_roll, k_base = jax.random.split(state.key, 4)
+        k_inputs, k_roll, k_base = jax.random.split(key, 3)
         inputs, index = self.training_inputs(state, k_inputs)
         behaviour = self.policy(state.policy_params, state.obs_stats)
         traj = rollout_inputs(
@@ -148,12 +157,24 @@ class Trainer:
             traj.reward / self.reward_scale, traj.mask, cfg.gamma
         )
         features = jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
-        batch = BaselineBatch(obs, returns, traj.mask, features, index, k_base)
+        return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_base)
 
+    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        cfg = self.cfg
+        key, k_collect = jax.random.split(state.key)
+        traj, batch = self.collect(state, k_collect)
+        obs, returns = batch.obs, batch.returns
         values, baseline_state, base_metrics = self.baseline.values_and_update(
             state.baseline_state, batch
         )
-        advantage = (returns - jax.lax.stop_gradient(values)) * traj.mask
+        values = jax.lax.stop_gradient(values)
+        # lambda = 1 (GAE off, the paper's setting) is G_t - b_t; gae() matches it to rounding.
+        if cfg.gae_lambda == 1.0:
+            advantage = (returns - values) * traj.mask
+        else:
+            advantage = jax.vmap(jax.vmap(gae, (0, 0, 0, None, None)), (0, 0, 0, None, None))(
+                traj.reward / self.reward_scale, values, traj.mask, cfg.gamma, cfg.gae_lambda
+            )
         policy_advantage = (
             normalize(advantage, traj.mask) if cfg.normalize_advantages else advantage
         )

@@ -6,9 +6,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs import grid_world, heuristics
-from idb_jax.returns import discounted_returns
-from idb_jax.rollout import rollout
+from envs import grid_world
 from tests.reference import grid_world as ref
 
 
@@ -45,23 +43,10 @@ def test_monte_carlo_variance_matches_closed_form(horizon, gamma):
     """Var of g = sum_t (a_t / 2)(G_t - b_t) at theta = 0, under b = V(s) = 0 and under the
     input-dependent b = E[G_t | z], estimated from rollouts of the env with idb_jax's returns,
     against pg_variance's finite sums (appendix A)."""
-    env = envs.make("grid_world_1d", horizon=horizon)
-    params = env.default_params
-    policy = lambda k, obs, s: (heuristics.coin_flip(k, obs, s, params), jnp.zeros(()))
-
-    def one(key):
-        kz, kr = jax.random.split(key)
-        z = env.sample_inputs(kz, params)
-        traj = rollout(env, params, policy, z, kr)
-        g = discounted_returns(traj.reward, traj.mask, gamma)
-        zr = discounted_returns(z.z, traj.mask, gamma)  # E[G_t | z] = sum gamma^l z_{t+l}
-        score = (2.0 * traj.action - 1.0) / 2.0
-        return jnp.sum(score * g), jnp.sum(score * (g - zr))
-
     num = 40_000
-    g_state, g_input = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(7), num))
+    samples = grid_world.monte_carlo_pg_variance(jax.random.key(7), horizon, gamma, num)
     want = grid_world.pg_variance(horizon, gamma)
-    for sample, key in ((np.asarray(g_state), "state"), (np.asarray(g_input), "input")):
+    for key, sample in samples.items():
         var = sample.var()
         # standard error of a sample variance: sqrt((m4 - var^2) / n)
         se = np.sqrt((np.mean((sample - sample.mean()) ** 4) - var**2) / num)

@@ -6,8 +6,10 @@ from typing import Any
 
 from idb_jax.algos.a2c import A2C
 from idb_jax.algos.base import Algorithm, PolicyBatch
+from idb_jax.algos.ppo import PPO
+from idb_jax.algos.trpo import TRPO
 
-REGISTRY = {"a2c": A2C}
+REGISTRY = {"a2c": A2C, "ppo": PPO, "trpo": TRPO}
 
 
 def make_algorithm(cfg: Any, policy_net: Any, dist: Any) -> Algorithm:

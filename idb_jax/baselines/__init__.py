@@ -24,6 +24,7 @@ REGISTRY = {
         cfg.inner_steps,
         cfg.first_order,
         cfg.inner_sample_steps,
+        cfg.inner_max_grad_norm,
     ),
     "lstm": lambda cfg: LSTMBaseline(cfg.hidden_sizes, cfg.value_learning_rate, cfg.lstm_size),
 }

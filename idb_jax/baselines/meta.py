@@ -13,8 +13,10 @@ For each input sequence ``z`` and its ``k`` rollouts (vmapped over the ``n`` seq
 A rollout's baseline comes from parameters adapted on the *other* half only, so it never sees
 that rollout's rewards or actions (Theorem 1 holds). The inner loss ``L_T[V]`` is the mean
 squared error against the return-to-go over the valid steps; with ``inner_sample_steps`` it
-uses that many randomly chosen steps per rollout instead of all of them (the outer loss and
-the baseline values always use every step).
+uses that many randomly chosen steps per rollout instead of all of them (the outer loss and the
+baseline values always use every step). The paper writes ``L_T`` as a sum and adapts at 1e-4;
+we use the mean, whose step size does not depend on how many steps a rollout has, and a
+default inner learning rate of 1e-2 (see ``TrainConfig.inner_learning_rate`` for why).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ class MetaBaseline(Baseline):
         inner_steps: int,
         first_order: bool = False,
         inner_sample_steps: int | None = None,
+        inner_max_grad_norm: float | None = None,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
         self.optimizer = optax.adam(meta_learning_rate)
@@ -48,17 +51,27 @@ class MetaBaseline(Baseline):
         self.inner_steps = inner_steps
         self.first_order = first_order
         self.inner_sample_steps = inner_sample_steps
+        self.inner_max_grad_norm = inner_max_grad_norm
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
         params = self.net.init(key, jnp.zeros((spec.obs_size,)))
         return ValueState(params, self.optimizer.init(params))
 
     # --- the inner loop -----------------------------------------------------------------------
+    def inner_loss(self, params, obs, returns, mask):
+        """``L_T[V]`` of Algorithm 1, as a mean over the group's (sampled) valid steps."""
+        sq = (self.net.apply(params, obs) - returns) ** 2
+        return jnp.sum(sq * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
     def adapt(self, params, obs, returns, mask):
         """``inner_steps`` SGD steps on one group of rollouts (Algorithm 1, lines 5 and 7)."""
 
         def sgd(p, _):
-            grads = jax.grad(value_loss, argnums=1)(self.net, p, obs, returns, mask)
+            grads = jax.grad(self.inner_loss)(p, obs, returns, mask)
+            if self.inner_max_grad_norm is not None:
+                norm = optax.tree.norm(grads)
+                scale = jnp.minimum(1.0, self.inner_max_grad_norm / (norm + 1e-12))
+                grads = jax.tree.map(lambda g: g * scale, grads)
             if self.first_order:
                 grads = jax.lax.stop_gradient(grads)
             return jax.tree.map(lambda w, g: w - self.inner_learning_rate * g, p, grads), None

@@ -1,0 +1,133 @@
+"""TRPO (Schulman et al. 2015) as in OpenAI baselines' ``trpo_mpi``: one trust-region step a batch.
+
+The paper's algorithm for the MuJoCo environments (section 6.1; experiment details: max KL
+``delta = 0.01``, GAE off). Maximize the surrogate ``L(theta) = mean_t[pi_theta(a_t | s_t) /
+pi_old(a_t | s_t) * A_t]`` over the valid steps subject to ``mean_t[KL(pi_old(. | s_t) ||
+pi_theta(. | s_t))] <= delta`` (the TRPO objective and constraint of the appendix on TRPO, whose
+theorem shows that any input-dependent baseline in ``A_t = G_t - b_t`` leaves the maximizer
+unchanged). The step: the natural-gradient direction ``s = F^-1 g`` by conjugate gradient, with
+``g`` the surrogate's gradient and ``F`` the Hessian of the mean KL at the old parameters (the
+Fisher information, plus damping), scaled to the edge of the trust region, ``sqrt(2 delta /
+s^T F s) * s``; then a backtracking line search takes the first fraction ``ratio^i`` of that step
+that improves the surrogate and keeps the KL within ``delta``, and no step if none does.
+Unlike ``trpo_mpi`` (which accepts up to ``1.5 delta``) the bound is ``delta`` itself, as in the
+paper's constraint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from idb_jax.algos.base import Algorithm, PolicyBatch
+from idb_jax.baselines.base import masked_mean
+
+
+def conjugate_gradient(
+    matvec: Callable[[jax.Array], jax.Array],
+    b: jax.Array,
+    iterations: int,
+    residual_tol: float = 1e-10,
+) -> jax.Array:
+    """Solve ``A x = b`` for a symmetric positive-definite ``A`` known only by ``x -> A x``.
+
+    Hestenes-Stiefel conjugate gradient from ``x = 0``, at most ``iterations`` steps, stopping
+    once the squared residual ``r^T r`` falls below ``residual_tol`` (as in ``trpo_mpi``).
+    """
+
+    def step(carry):
+        i, x, r, p, rr = carry
+        z = matvec(p)
+        alpha = rr / (p @ z)
+        x, r = x + alpha * p, r - alpha * z
+        rr_new = r @ r
+        return i + 1, x, r, r + (rr_new / rr) * p, rr_new
+
+    def running(carry):
+        i, *_, rr = carry
+        return (i < iterations) & (rr >= residual_tol)
+
+    init = (jnp.int32(0), jnp.zeros_like(b), b, b, b @ b)
+    return jax.lax.while_loop(running, step, init)[1]
+
+
+class TRPO(Algorithm):
+    name = "trpo"
+
+    def __init__(self, policy_net: Any, dist: Any, cfg: Any):
+        self.policy_net, self.dist = policy_net, dist
+        self.max_kl = cfg.trpo_max_kl
+        self.cg_iterations = cfg.trpo_cg_iterations
+        self.cg_damping = cfg.trpo_cg_damping
+        self.backtrack_steps = cfg.trpo_backtrack_steps
+        self.backtrack_ratio = cfg.trpo_backtrack_ratio
+
+    def init(self, policy_params: Any) -> None:
+        return None
+
+    def surrogate_and_kl(
+        self, params: Any, old_out: jax.Array, batch: PolicyBatch
+    ) -> tuple[jax.Array, jax.Array]:
+        """``L(theta)`` and the mean ``KL(pi_old || pi_theta)`` over the valid steps."""
+        out = self.policy_net.apply(params, batch.obs)
+        ratio = jnp.exp(self.dist.log_prob(out, batch.action) - batch.log_prob)
+        surrogate = masked_mean(ratio * batch.advantage, batch.mask)
+        return surrogate, masked_mean(self.dist.kl(old_out, out), batch.mask)
+
+    def fisher_vector_product(
+        self, policy_params: Any, batch: PolicyBatch
+    ) -> Callable[[jax.Array], jax.Array]:
+        """``v -> (F + damping I) v`` on flat parameter vectors, ``F`` the Hessian of the mean KL
+        at ``policy_params`` (forward-over-reverse, linearized once for all CG iterations)."""
+        flat, unravel = ravel_pytree(policy_params)
+        old_out = jax.lax.stop_gradient(self.policy_net.apply(policy_params, batch.obs))
+        kl_grad = jax.grad(lambda f: self.surrogate_and_kl(unravel(f), old_out, batch)[1])
+        _, hessian_vector_product = jax.linearize(kl_grad, flat)
+        return lambda v: hessian_vector_product(v) + self.cg_damping * v
+
+    def update(self, policy_params, algo_state, batch: PolicyBatch, iteration):
+        flat, unravel = ravel_pytree(policy_params)
+        old_out = jax.lax.stop_gradient(self.policy_net.apply(policy_params, batch.obs))
+        losses = lambda f: self.surrogate_and_kl(unravel(f), old_out, batch)
+        surrogate_old, grad = jax.value_and_grad(lambda f: losses(f)[0])(flat)
+
+        fvp = self.fisher_vector_product(policy_params, batch)
+        direction = conjugate_gradient(fvp, grad, self.cg_iterations)
+        shs = direction @ fvp(direction)
+        # s = 0 (a zero gradient) gives shs = 0: a zero step, which the line search rejects.
+        full_step = direction * jnp.sqrt(2 * self.max_kl / jnp.maximum(shs, jnp.finfo(shs).tiny))
+
+        def try_step(carry):
+            i, _, _, _ = carry
+            surrogate, kl = losses(flat + self.backtrack_ratio**i * full_step)
+            improvement = surrogate - surrogate_old
+            ok = jnp.isfinite(surrogate) & jnp.isfinite(kl) & (kl <= self.max_kl)
+            return i + 1, ok & (improvement > 0), improvement, kl
+
+        def searching(carry):
+            i, accepted, _, _ = carry
+            return (i < self.backtrack_steps) & ~accepted
+
+        zero = jnp.zeros((), flat.dtype)
+        tries, accepted, improvement, kl = jax.lax.while_loop(
+            searching, try_step, (jnp.int32(0), jnp.bool_(False), zero, zero)
+        )
+        fraction = jnp.where(accepted, self.backtrack_ratio ** (tries - 1), 0.0)
+        new_flat = jnp.where(accepted, flat + fraction * full_step, flat)
+        improvement = jnp.where(accepted, improvement, 0.0)
+        metrics = {
+            "policy_loss": -(surrogate_old + improvement),
+            "entropy": masked_mean(self.dist.entropy(old_out), batch.mask),
+            "kl": jnp.where(accepted, kl, 0.0),
+            "surrogate_improvement": improvement,
+            "expected_improvement": grad @ full_step,
+            "step_accepted": accepted.astype(flat.dtype),
+            "step_fraction": fraction,
+            "line_search_tries": tries.astype(flat.dtype),
+            "grad_norm": jnp.linalg.norm(grad),
+        }
+        return unravel(new_flat), algo_state, metrics
