@@ -286,17 +286,38 @@ def _finishing_interval(
 ) -> jax.Array:
     """The first ``m >= job`` with ``arrival[m + 1] - arrival[job] >= sojourn``, else last_job.
 
-    A lower-bound binary search with a static number of halvings (no data-dependent loop).
-    Differences of absolute arrival times are formed before comparing, which keeps the
-    decision exact in float32 far into long episodes.
+    A static k-ary search: ``levels`` rounds, each comparing ``fanout`` arrival times at once
+    (``fanout ** levels >= num_jobs``, ``fanout <= 32``): 2 rounds of at most 23 for 500 jobs,
+    4 rounds for 100,000. One wide gather per round vectorizes far better under vmap than the
+    ``log2(num_jobs)`` dependent single-element gathers of a binary search, and no round
+    depends on the data's size. Differences of absolute arrival times are formed before
+    comparing, which keeps the decision exact in float32 far into long episodes.
     """
+    n = last_job + 1
+    levels = max(1, math.ceil(math.log(n, 32)))
+    fanout = max(2, math.ceil(n ** (1.0 / levels)))
+    while fanout**levels < n:
+        fanout += 1
     now = arrival[job]
-    lo, hi = job, jnp.int32(last_job)
-    for _ in range(max(1, math.ceil(math.log2(last_job + 1)))):
-        mid = (lo + hi) // 2
-        ends_by_then = arrival[jnp.minimum(mid + 1, last_job)] - now >= sojourn
-        ends_by_then = ends_by_then | (mid == last_job)
-        searching = lo < hi
-        hi = jnp.where(searching & ends_by_then, mid, hi)
-        lo = jnp.where(searching & ~ends_by_then, mid + 1, lo)
-    return lo
+    # ``start``: every arrival before it ends before the job does (or start == 0); the first
+    # arrival at or after the job's completion lies in [start, start + fanout ** (level + 1)].
+    start = jnp.int32(0)
+    for level in reversed(range(levels)):
+        stride = fanout**level
+        if level == levels - 1:  # the top round starts at 0: a static strided slice
+            index = stride * jnp.arange(fanout, dtype=jnp.int32)
+            times = arrival[jnp.minimum(index, last_job)]
+        elif level == 0 and fanout <= n:  # the last round: one contiguous window
+            first = jnp.minimum(start, n - fanout)
+            index = first + jnp.arange(fanout, dtype=jnp.int32)
+            times = jax.lax.dynamic_slice(arrival, (first,), (fanout,))
+        else:
+            index = start + stride * jnp.arange(fanout, dtype=jnp.int32)
+            times = arrival[jnp.minimum(index, last_job)]
+        before = (index >= start) & (index < n) & (times - now < sojourn)
+        below = jnp.sum(before, dtype=jnp.int32)
+        step = below if level == 0 else jnp.maximum(below - 1, 0)
+        start = start + stride * step
+    # ``start`` is now the first arrival the job does not finish before (n if none); the
+    # interval it finishes in ends there. Arrivals up to the job's own never count.
+    return jnp.clip(jnp.maximum(start, job + 1) - 1, job, last_job)
