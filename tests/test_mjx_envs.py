@@ -1,0 +1,384 @@
+"""The MJX environments (``envs/mjx``) on the CPU, kept tiny.
+
+MJX compiles slowly on a CPU, so each environment compiles one batched reset and one batched
+step (``jit(vmap(...))``, batch 2), shared by its tests through a module fixture; every
+physics test then runs a handful of decisions. Tests that need no compiled physics (input
+processes, model building, sizes via ``eval_shape``) run unmarked; those that compile an
+environment are marked slow.
+"""
+
+from __future__ import annotations
+
+import types
+import xml.etree.ElementTree as ET
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs.mjx import halfcheetah_tiles, physics, walker2d_wind
+
+BATCH = 2
+MJX_ENVS = ["walker2d_wind", "walker2d_wind_pomdp", "halfcheetah_tiles", "arm7dof_tracking"]
+
+
+def _stack(*trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _row(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _assert_trees_equal(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _trees_differ(a, b) -> bool:
+    return any(
+        not np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def _compiled(name: str) -> types.SimpleNamespace:
+    env = envs.make(name)
+    params = env.default_params
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None, 0)))
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+
+    def inputs(*seeds):
+        return _stack(*(env.sample_inputs(jax.random.key(s), params) for s in seeds))
+
+    def run(z, keys, num_steps, action_seed=0):
+        """Reset with batched inputs ``z``, then take the same random actions in every row."""
+        obs, state = reset(keys, params, z)
+        shape = (num_steps, 1, env.action_size(params))
+        actions = jax.random.uniform(jax.random.key(action_seed), shape, minval=-1, maxval=1)
+        actions = jnp.repeat(actions, BATCH, axis=1)
+        trace = [(obs, state, None, None, None)]
+        for a in actions:
+            obs, state, reward, done, info = step(keys, state, a, params)
+            trace.append((obs, state, reward, done, info))
+        return trace
+
+    return types.SimpleNamespace(
+        env=env, params=params, reset=reset, step=step, inputs=inputs, run=run
+    )
+
+
+def _keys(*seeds):
+    return jnp.stack([jax.random.key(s) for s in seeds])
+
+
+@pytest.fixture(scope="module")
+def walker():
+    return _compiled("walker2d_wind")
+
+
+@pytest.fixture(scope="module")
+def cheetah():
+    return _compiled("halfcheetah_tiles")
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return _compiled("arm7dof_tracking")
+
+
+# --- input processes (no physics) -------------------------------------------------------------
+
+
+def test_clipped_random_walk_matches_a_loop():
+    rng = np.random.default_rng(0)
+    start = rng.uniform(-1, 1, (3,)).astype(np.float32)
+    steps = rng.normal(0, 2.0, (200, 3)).astype(np.float32)
+    low, high = np.float32([-3, -1, -5]), np.float32([3, 4, 5])
+    expected = [start]
+    for s in steps:
+        expected.append(np.clip(expected[-1] + s, low, high))
+    path = physics.clipped_random_walk(jnp.asarray(start), jnp.asarray(steps), low, high)
+    assert path.shape == (201, 3)
+    np.testing.assert_allclose(np.asarray(path), np.stack(expected), atol=1e-4)
+    assert np.any(np.isclose(np.stack(expected), low) | np.isclose(np.stack(expected), high))
+
+
+def _samples(env, params, n: int):
+    """``n`` input sequences, drawn by one compiled program per env (params are arguments)."""
+    keys = jax.random.split(jax.random.key(0), n)
+    return jax.jit(jax.vmap(env.sample_inputs, in_axes=(0, None)))(keys, params)
+
+
+def test_wind_follows_appendix_k():
+    env = envs.make("walker2d_wind")
+    p = env.default_params
+    wind = np.asarray(_samples(env, p, 32).wind)
+    assert wind.shape == (32, 1000) and wind.dtype == np.float32
+    assert np.all(np.abs(wind[:, 0]) <= 1.0)
+    assert np.all(np.abs(wind) <= 10.0)
+    assert np.any(np.abs(wind) == 10.0)  # a N(0, 1) walk reaches the bound within 1000 steps
+    assert not np.array_equal(wind[0], wind[1])
+    unbounded = np.asarray(_samples(env, p.replace(wind_bound=jnp.float32(1e6)), 32).wind)
+    np.testing.assert_array_equal(unbounded[:, 0], wind[:, 0])
+    assert abs(np.std(np.diff(unbounded, axis=1)) - 1.0) < 0.02
+
+
+def test_tile_damping_follows_appendix_k():
+    env = envs.make("halfcheetah_tiles")
+    damping = np.asarray(_samples(env, env.default_params, 64).damping)
+    assert damping.shape == (64, 50)
+    assert np.all((damping >= 0.0) & (damping <= 10.0))
+    assert abs(damping.mean() - 5.0) < 0.3
+    assert not np.array_equal(damping[0], damping[1])
+
+
+def test_target_follows_appendix_k():
+    env = envs.make("arm7dof_tracking")
+    p = env.default_params
+    target = np.asarray(_samples(env, p, 32).target)
+    low, high = np.float32([-0.1, -0.2, -0.5]), np.float32([0.4, 0.2, 0.5])
+    assert target.shape == (32, 1000, 3)
+    assert np.all((target >= low) & (target <= high))
+    assert np.all(np.any((target == low) | (target == high), axis=(0, 1)))
+    assert not np.array_equal(target[0], target[1])
+    # Without the box the same draws are a plain N(0, 0.1) walk from the same start.
+    wide = p.replace(target_low=jnp.full(3, -1e6), target_high=jnp.full(3, 1e6))
+    free = np.asarray(_samples(env, wide, 32).target)
+    assert abs(np.std(np.diff(free, axis=1)) - 0.1) < 0.002
+
+
+def test_input_features():
+    for name, width in (("walker2d_wind", 1), ("halfcheetah_tiles", 10), ("arm7dof_tracking", 3)):
+        env = envs.make(name)
+        p = env.default_params
+        z = _row(_samples(env, p, 1), 0)
+        features = np.asarray(env.input_features(z, p))
+        assert features.shape == (env.episode_length(p), width) == (1000, width)
+        assert env.input_feature_size(p) == width
+        assert 0.1 <= env.reward_scale(p) <= 10.0
+        if name == "walker2d_wind":
+            np.testing.assert_allclose(features[:, 0], np.asarray(z.wind) / 10.0, rtol=1e-6)
+        if name == "halfcheetah_tiles":
+            blocks = np.asarray(z.damping).reshape(10, 5).mean(1) / 10.0
+            np.testing.assert_allclose(features[3], blocks, rtol=1e-6)
+            assert np.all(features == features[0])
+        if name == "arm7dof_tracking":
+            np.testing.assert_array_equal(features, np.asarray(z.target))
+
+
+def test_bad_parameters_and_inputs_are_rejected():
+    with pytest.raises(ValueError, match="wind_step_std"):
+        envs.make("walker2d_wind", wind_step_std=-1.0)
+    with pytest.raises(ValueError, match="feature_blocks"):
+        envs.make("halfcheetah_tiles", feature_blocks=7)
+    with pytest.raises(ValueError, match="target_low"):
+        envs.make("arm7dof_tracking", target_low=(1.0, 0.0, 0.0), target_high=(0.0, 1.0, 1.0))
+    walker = envs.make("walker2d_wind")
+    with pytest.raises(ValueError, match="episode_length"):
+        walker.validate_inputs(walker2d_wind.Inputs(jnp.zeros(10)), walker.default_params)
+    with pytest.raises(ValueError, match="damping"):
+        halfcheetah_tiles.Inputs.create(np.full(50, -1.0))
+
+
+# --- models and sizes (no compiled physics) ----------------------------------------------------
+
+
+def test_sizes_match_what_reset_and_step_return():
+    expected_obs = {
+        "walker2d_wind": 18,
+        "walker2d_wind_pomdp": 17,
+        "halfcheetah_tiles": 17,
+        "arm7dof_tracking": 23,
+    }
+    for name in MJX_ENVS:
+        env = envs.make(name)
+        p = env.default_params
+        assert not env.discrete and env.episode_length(p) == 1000
+        z = env.sample_inputs(jax.random.key(0), p)
+        obs, state = jax.eval_shape(env.reset, jax.random.key(0), p, z)
+        action = jnp.zeros(env.action_size(p))
+        out = jax.eval_shape(env.step, jax.random.key(0), state, action, p)
+        assert obs.shape == out[0].shape == (env.observation_size(p),) == (expected_obs[name],)
+        assert obs.dtype == out[0].dtype == jnp.float32
+        assert out[2].shape == out[3].shape == ()
+        assert out[2].dtype == jnp.float32 and out[3].dtype == jnp.bool_
+        assert state.data.ctrl.shape == (env.action_size(p),)
+
+
+def test_cheetah_keeps_the_standard_masses_and_floats_its_tiles():
+    env = envs.make("halfcheetah_tiles")
+    m = env._mj_model
+    # Brax's file scales the cheetah to compiler/settotalmass (14 kg), i.e. multiplies every
+    # mass and inertia of the density-1000 model by one factor; the env must match that.
+    root = physics.brax_asset("half_cheetah.xml")
+    total = float(root.find("compiler").attrib.pop("settotalmass"))
+    standard = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+    scale = total / standard.body_mass.sum()
+    n = standard.nbody
+    np.testing.assert_allclose(m.body_mass[:n], scale * standard.body_mass, rtol=1e-6)
+    np.testing.assert_allclose(m.body_inertia[:n], scale * standard.body_inertia, rtol=1e-6)
+    assert m.body_mass[:n].sum() == pytest.approx(14.0)
+    assert m.nbody == n + 50 and m.nv == standard.nv + 50
+    # A tile at rest sits at the water line: its spring carries its weight at q = 0.
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.qacc[env._tile_dofs], 0.0, atol=1e-6)
+    # MJX reads max_geom_pairs at numeric_data[id]; that is its value only if it comes first.
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")
+    assert m.numeric_data[i] == env.default_params.max_tile_pairs == 10
+
+
+def test_tile_pair_limit_keeps_every_contact():
+    """Every tile contact MuJoCo finds lies among the pairs MJX's broad phase keeps.
+
+    MuJoCo (C) checks all 250 cheetah-tile pairs; MJX narrows them to the ``max_tile_pairs``
+    closest by bounding-sphere distance. Random and periodic motions, which flip the cheetah
+    onto its back, must never touch a tile through a pair outside that set.
+    """
+    env = envs.make("halfcheetah_tiles")
+    m, k = env._mj_model, env.default_params.max_tile_pairs
+    tiles = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"tile{i}") for i in range(50)]
+    pairs = np.array([(g, t) for g in np.flatnonzero(m.geom_contype) for t in tiles])
+    index = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
+    rng = np.random.default_rng(0)
+    touching = 0
+    for episode in range(4):
+        d = mujoco.MjData(m)
+        d.qpos[:9] += rng.uniform(-0.1, 0.1, 9)
+        m.dof_damping[env._tile_dofs] = rng.uniform(0, 10, 50)
+        for t in range(200):
+            d.ctrl[:] = rng.uniform(-1, 1, 6) if episode % 2 else np.sin(0.3 * t + np.arange(6))
+            for _ in range(env.default_params.frame_skip):
+                mujoco.mj_step(m, d)
+                gap = np.linalg.norm(d.geom_xpos[pairs[:, 0]] - d.geom_xpos[pairs[:, 1]], axis=1)
+                gap -= m.geom_rbound[pairs[:, 0]] + m.geom_rbound[pairs[:, 1]]
+                kept = set(np.argsort(gap, kind="stable")[:k].tolist())
+                for c in d.contact[: d.ncon]:
+                    i = index.get((c.geom1, c.geom2), index.get((c.geom2, c.geom1)))
+                    if i is not None:
+                        touching += 1
+                        assert i in kept, (episode, t, c.geom1, c.geom2)
+    assert touching > 100
+
+
+# --- compiled physics (slow: one compile per environment) --------------------------------------
+
+
+@pytest.mark.slow
+def test_walker_replays_its_wind(walker):
+    z_a = walker.inputs(0, 0)
+    trace = walker.run(z_a, _keys(1, 2), num_steps=3)  # same wind, different reset noise
+    wind = np.asarray(z_a.wind[0])
+    torso = physics.body_id(walker.env._mj_model, "torso")
+    for t, (obs, state, _reward, done, info) in enumerate(trace):
+        np.testing.assert_array_equal(obs[:, -1], wind[t])  # the force sensor reads wind[t]
+        if t:
+            np.testing.assert_array_equal(info["wind_force"], wind[t - 1])
+            np.testing.assert_array_equal(state.data.xfrc_applied[:, torso, 0], wind[t - 1])
+            assert not np.any(done)
+    assert _trees_differ(_row(trace[-1][1].data, 0), _row(trace[-1][1].data, 1))
+
+    same = walker.run(z_a, _keys(1, 1), num_steps=3)  # same wind, same noise, same actions
+    _assert_trees_equal(_row(same[-1][1], 0), _row(same[-1][1], 1))
+    mixed = walker.run(walker.inputs(0, 1), _keys(1, 1), num_steps=3)
+    _assert_trees_equal(_row(mixed[-1][1], 0), _row(same[-1][1], 0))  # replay across calls
+    assert _trees_differ(_row(mixed[-1][1].data, 0), _row(mixed[-1][1].data, 1))
+    assert not np.array_equal(mixed[-1][4]["wind_force"][0], mixed[-1][4]["wind_force"][1])
+
+
+@pytest.mark.slow
+def test_walker_falls_times_out_and_stays_done(walker):
+    p = walker.params
+    _, state = walker.reset(_keys(1, 2), p, walker.inputs(0, 1))
+    # Row 0 tilted beyond the healthy angle falls; row 1 takes the last decision.
+    tilted = state.data.qpos.at[0, 2].set(1.3)
+    state = state.replace(data=state.data.replace(qpos=tilted), t=state.t.at[1].set(999))
+    obs, state, reward, done, info = walker.step(_keys(1, 2), state, jnp.zeros((2, 6)), p)
+    assert done.tolist() == [True, True]
+    assert info["truncated"].tolist() == [False, True]
+    assert np.all(reward != 0)
+    obs2, state2, reward2, done2, info2 = walker.step(_keys(3, 4), state, jnp.ones((2, 6)), p)
+    assert done2.tolist() == [True, True] and reward2.tolist() == [0.0, 0.0]
+    _assert_trees_equal(state2, state)
+    np.testing.assert_array_equal(obs2, obs)
+    assert all(np.all(v == 0) for v in info2.values())
+
+
+@pytest.mark.slow
+def test_pomdp_walker_hides_the_wind(walker):
+    pomdp = envs.make("walker2d_wind_pomdp")
+    z = walker.inputs(0, 1)
+    obs_mdp, _ = walker.reset(_keys(1, 2), walker.params, z)
+    obs, _ = jax.jit(jax.vmap(pomdp.reset, in_axes=(0, None, 0)))(
+        _keys(1, 2), pomdp.default_params, z
+    )
+    assert obs.shape == (BATCH, pomdp.observation_size(pomdp.default_params)) == (BATCH, 17)
+    np.testing.assert_array_equal(obs, obs_mdp[:, :-1])
+
+
+@pytest.mark.slow
+def test_cheetah_damping_enters_the_model_per_rollout(cheetah):
+    env, p = cheetah.env, cheetah.params
+    z = cheetah.inputs(0, 1)
+    models = jax.vmap(lambda z: env._rollout_model(z, p))(z)
+    np.testing.assert_array_equal(models.dof_damping[:, env._tile_dofs], z.damping)
+
+    same = cheetah.run(cheetah.inputs(0, 0), _keys(1, 1), num_steps=8)
+    _assert_trees_equal(_row(same[-1][1], 0), _row(same[-1][1], 1))
+    mixed = cheetah.run(z, _keys(1, 1), num_steps=8)
+    _assert_trees_equal(_row(mixed[-1][1], 0), _row(same[-1][1], 0))
+    # By the eighth decision the cheetah has landed: the tiles' damping shows in the motion.
+    assert _trees_differ(_row(mixed[-1][1].data, 0), _row(mixed[-1][1].data, 1))
+    tile_qpos = np.asarray(mixed[-1][1].data.qpos[:, 9:])
+    assert np.any(tile_qpos < -1e-3)  # the cheetah's weight sinks the tiles it stands on
+    obs, state, reward, done, info = mixed[-1]
+    assert not np.any(done) and np.all(np.isfinite(obs))
+    np.testing.assert_allclose(reward, info["reward_forward"] + info["reward_ctrl"], rtol=1e-6)
+    assert np.all(info["tile"] >= 0)
+
+
+@pytest.mark.slow
+def test_cheetah_times_out_and_stays_done(cheetah):
+    p = cheetah.params
+    _, state = cheetah.reset(_keys(1, 2), p, cheetah.inputs(0, 1))
+    state = state.replace(t=state.t.at[1].set(999), done=state.done.at[0].set(True))
+    obs, state2, reward, done, info = cheetah.step(_keys(1, 2), state, jnp.ones((2, 6)), p)
+    assert done.tolist() == [True, True] and info["truncated"].tolist() == [False, True]
+    assert reward[0] == 0.0 and reward[1] != 0.0
+    _assert_trees_equal(_row(state2, 0), _row(state, 0))
+    _, state3, reward3, done3, _ = cheetah.step(_keys(1, 2), state2, jnp.ones((2, 6)), p)
+    assert done3.tolist() == [True, True] and reward3.tolist() == [0.0, 0.0]
+    _assert_trees_equal(state3, state2)
+
+
+@pytest.mark.slow
+def test_arm_tracks_the_replayed_target(arm):
+    env, p = arm.env, arm.params
+    z = arm.inputs(0, 1)
+    trace = arm.run(z, _keys(1, 1), num_steps=3)
+    target = np.asarray(z.target)
+    for t, (obs, state, reward, _done, info) in enumerate(trace):
+        np.testing.assert_array_equal(obs[:, 17:20], target[:, t])  # observes target[t]
+        if t:
+            np.testing.assert_array_equal(info["target_position"], target[:, t - 1])
+            np.testing.assert_array_equal(state.data.mocap_pos[:, 0], target[:, t - 1])
+            hand = np.asarray(info["hand_position"])
+            np.testing.assert_allclose(obs[:, 14:17], hand)
+            expected = -np.sum((hand - target[:, t - 1]) ** 2, axis=-1)
+            np.testing.assert_allclose(reward, expected, rtol=1e-5)
+    assert _trees_differ(_row(trace[-1][1].data, 0), _row(trace[-1][1].data, 1))
+    same = arm.run(arm.inputs(0, 0), _keys(1, 1), num_steps=3)
+    _assert_trees_equal(_row(same[-1][1], 0), _row(same[-1][1], 1))
+    _assert_trees_equal(_row(same[-1][1], 0), _row(trace[-1][1], 0))
+
+    _, state = arm.reset(_keys(1, 2), p, z)
+    state = state.replace(t=state.t.at[1].set(999), done=state.done.at[0].set(True))
+    obs, state2, reward, done, info = arm.step(_keys(1, 2), state, jnp.ones((2, 7)), p)
+    assert done.tolist() == [True, True] and info["truncated"].tolist() == [False, True]
+    assert reward[0] == 0.0 and reward[1] < 0.0
+    _assert_trees_equal(_row(state2, 0), _row(state, 0))
+    assert env.action_size(p) == 7
