@@ -120,6 +120,7 @@ class LoadBalanceState:
     inputs: Inputs
     job: jax.Array  # i32: index of the job arriving now, the decision at hand
     work_left: jax.Array  # f32[K]: work queued at each server at arrival_time[job]
+    work_error: jax.Array  # f32[K]: the rounding error of work_left (compensated summation)
     queue_length: jax.Array  # i32[K]: jobs at each server at arrival_time[job]
     completions: jax.Array  # int[num_jobs, K]: jobs of server k finishing in interval m
     partial: jax.Array  # f32[num_jobs]: sum of (completion - arrival_time[m]) over interval m
@@ -180,7 +181,10 @@ class LoadBalance(InputDrivenEnv):
         k_gap, k_size = jax.random.split(key)
         gaps = jax.random.exponential(k_gap, (params.num_jobs,)) * params.mean_interarrival
         sizes = jax.random.pareto(k_size, params.job_size_shape, (params.num_jobs,))
-        return Inputs(jnp.cumsum(gaps), sizes * params.job_size_scale)
+        # XLA's parallel prefix sum can round a later partial sum below an earlier one in
+        # long float32 sequences; cummax restores the non-decreasing order the env promises.
+        arrival = jax.lax.cummax(jnp.cumsum(gaps))
+        return Inputs(arrival, sizes * params.job_size_scale)
 
     def validate_inputs(self, inputs: Inputs, params: LoadBalanceParams) -> None:
         arrival, size = np.asarray(inputs.arrival_time), np.asarray(inputs.job_size)
@@ -200,6 +204,7 @@ class LoadBalance(InputDrivenEnv):
             inputs=inputs,
             job=jnp.int32(0),
             work_left=jnp.zeros(k, jnp.float32),
+            work_error=jnp.zeros(k, jnp.float32),
             queue_length=jnp.zeros(k, jnp.int32),
             completions=jnp.zeros((t, k), _count_dtype(t)),
             partial=jnp.zeros(t, jnp.float32),
@@ -224,8 +229,12 @@ class LoadBalance(InputDrivenEnv):
         gap = jnp.where(is_last, 0.0, arrival[jnp.minimum(j + 1, last_job)] - now)
 
         chosen = jnp.arange(params.num_servers) == server  # one-hot: no scatter on [K] arrays
-        work = state.work_left + jnp.where(chosen, size[j], 0.0)
-        sojourn = jnp.sum(jnp.where(chosen, work / params.service_rates, 0.0))
+        # Work left is a running sum over the whole busy period of a server (tens of thousands
+        # of steps behind a huge Pareto job); compensated (two-sum) updates keep its float32
+        # rounding from accumulating.
+        work, error = _two_sum(state.work_left, jnp.where(chosen, size[j], 0.0))
+        error = state.work_error + error
+        sojourn = jnp.sum(jnp.where(chosen, (work + error) / params.service_rates, 0.0))
         m = _finishing_interval(arrival, j, sojourn, last_job)
         completions = state.completions.at[m, server].add(live.astype(state.completions.dtype))
         partial = state.partial.at[m].add(jnp.where(live, sojourn - (arrival[m] - now), 0.0))
@@ -235,11 +244,15 @@ class LoadBalance(InputDrivenEnv):
         running_through = jnp.sum(queue - finishing)  # 0 on the last step: all jobs finish
         reward = -(running_through * gap + partial[j])
 
-        work = jnp.maximum(work - params.service_rates * gap, 0.0)
+        work, served_error = _two_sum(work, -params.service_rates * gap)
+        idle = work + (error + served_error) <= 0.0
+        work, error = _fast_two_sum(work, error + served_error)
+        work, error = jnp.where(idle, 0.0, work), jnp.where(idle, 0.0, error)
         new = LoadBalanceState(
             inputs=state.inputs,
             job=jnp.where(live, jnp.minimum(j + 1, last_job), j),
             work_left=jnp.where(live, jnp.where(is_last, 0.0, work), state.work_left),
+            work_error=jnp.where(live, jnp.where(is_last, 0.0, error), state.work_error),
             queue_length=jnp.where(
                 live, jnp.where(is_last, 0, queue - finishing), state.queue_length
             ),
@@ -279,6 +292,19 @@ class LoadBalance(InputDrivenEnv):
     def reward_scale(self, params: LoadBalanceParams) -> float:
         """About one gap times the number of servers: the order of one step's reward."""
         return float(params.mean_interarrival) * params.num_servers
+
+
+def _two_sum(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``a + b`` and its exact rounding error (Knuth's TwoSum)."""
+    total = a + b
+    b_part = total - a
+    return total, (a - (total - b_part)) + (b - b_part)
+
+
+def _fast_two_sum(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Renormalize ``a + b`` (|a| >= |b|) into a leading part and a small remainder."""
+    total = a + b
+    return total, b - (total - a)
 
 
 def _finishing_interval(
