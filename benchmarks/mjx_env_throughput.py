@@ -1,0 +1,114 @@
+"""Environment steps per second of the MJX environments, next to a bare MJX step of the same
+standard model with the same frame skip (the cost of the physics alone).
+
+B parallel rollouts of T decisions with uniform random actions, under one ``lax.scan``;
+compiled and run once, then the best of two timed runs.
+
+    python benchmarks/mjx_env_throughput.py --batch 4096 --steps 100
+    python benchmarks/mjx_env_throughput.py --envs walker2d_wind --bare walker2d.xml:4 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+import envs  # noqa: E402
+from envs.mjx import physics  # noqa: E402
+
+
+def best_time(fn, *args) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return min(times), first
+
+
+def bench_env(name: str, batch: int, steps: int) -> dict:
+    env = envs.make(name)
+    params = env.default_params
+    keys = jax.random.split(jax.random.key(0), batch)
+    z = jax.jit(jax.vmap(env.sample_inputs, in_axes=(0, None)))(keys, params)
+    _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None, 0)))(keys, params, z)
+    size = env.action_size(params)
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def run(state, key):
+        def body(carry, k):
+            state, ret = carry
+            action = jax.random.uniform(k, (batch, size), minval=-1, maxval=1)
+            _, state, reward, _, _ = step(keys, state, action, params)
+            return (state, ret + reward), None
+
+        return jax.lax.scan(body, (state, jnp.zeros(batch)), jax.random.split(key, steps))[0]
+
+    seconds, first = best_time(run, state, jax.random.key(1))
+    return {"steps_per_s": batch * steps / seconds, "compile_and_first_run_s": first}
+
+
+def bench_bare(xml: str, frame_skip: int, batch: int, steps: int) -> dict:
+    mj, model = physics.load_model(physics.brax_asset(xml))
+    qpos = jnp.tile(jnp.asarray(mj.qpos0, jnp.float32), (batch, 1))
+    data = jax.vmap(lambda q: physics.init_data(model, q, jnp.zeros(mj.nv)))(qpos)
+
+    @jax.jit
+    def run(data, key):
+        def body(d, k):
+            a = jax.random.uniform(k, (batch, mj.nu), minval=-1, maxval=1)
+            return jax.vmap(lambda d, a: physics.simulate(model, d, a, frame_skip))(d, a), None
+
+        return jax.lax.scan(body, data, jax.random.split(key, steps))[0]
+
+    seconds, first = best_time(run, data, jax.random.key(1))
+    return {"steps_per_s": batch * steps / seconds, "compile_and_first_run_s": first}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument(
+        "--envs", nargs="+", default=["walker2d_wind", "halfcheetah_tiles", "arm7dof_tracking"]
+    )
+    parser.add_argument(
+        "--bare",
+        nargs="*",
+        default=["walker2d.xml:4", "half_cheetah.xml:5"],
+        help="Brax model XML:frame_skip to time as a bare MJX step",
+    )
+    parser.add_argument("--batch", type=int, default=4096)
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    results = {}
+    for name in args.envs:
+        results[name] = bench_env(name, args.batch, args.steps)
+        print(f"{name:22} {results[name]['steps_per_s']:14,.0f} env steps/s", flush=True)
+    for spec in args.bare:
+        xml, frame_skip = spec.split(":")
+        results[f"bare:{xml}"] = bench_bare(xml, int(frame_skip), args.batch, args.steps)
+        print(f"bare {xml:17} {results[f'bare:{xml}']['steps_per_s']:14,.0f} steps/s", flush=True)
+    out = {"device": jax.devices()[0].device_kind, "batch": args.batch, "results": results}
+    if args.json:
+        print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
