@@ -312,13 +312,35 @@ def _finishing_interval(
 ) -> jax.Array:
     """The first ``m >= job`` with ``arrival[m + 1] - arrival[job] >= sojourn``, else last_job.
 
-    A static k-ary search: ``levels`` rounds, each comparing ``fanout`` arrival times at once
-    (``fanout ** levels >= num_jobs``, ``fanout <= 32``): 2 rounds of at most 23 for 500 jobs,
-    4 rounds for 100,000. One wide gather per round vectorizes far better under vmap than the
-    ``log2(num_jobs)`` dependent single-element gathers of a binary search, and no round
-    depends on the data's size. Differences of absolute arrival times are formed before
+    Two static searches (no data-dependent loop), picked by the backend at trace time, since
+    they measure opposite ways: on the CPU a k-ary search (a few rounds, each comparing up to 32
+    arrival times in one wide gather) is twice as fast as a binary search, whose
+    ``log2(num_jobs)`` dependent single-element gathers vectorize badly; on a GPU, where the
+    step is memory-bound, the binary search reads fewer bytes and is 1.5x faster (H100
+    measurements in docs/RESULTS.md). Differences of absolute arrival times are formed before
     comparing, which keeps the decision exact in float32 far into long episodes.
     """
+    if jax.default_backend() == "cpu":
+        return _kary_search(arrival, job, sojourn, last_job)
+    return _binary_search(arrival, job, sojourn, last_job)
+
+
+def _binary_search(arrival, job, sojourn, last_job):
+    now = arrival[job]
+    lo, hi = job, jnp.int32(last_job)
+    for _ in range(max(1, math.ceil(math.log2(last_job + 1)))):
+        mid = (lo + hi) // 2
+        ends_by_then = arrival[jnp.minimum(mid + 1, last_job)] - now >= sojourn
+        ends_by_then = ends_by_then | (mid == last_job)
+        searching = lo < hi
+        hi = jnp.where(searching & ends_by_then, mid, hi)
+        lo = jnp.where(searching & ~ends_by_then, mid + 1, lo)
+    return lo
+
+
+def _kary_search(arrival, job, sojourn, last_job):
+    """``levels`` rounds of ``fanout`` comparisons, ``fanout ** levels >= num_jobs``: 2 rounds
+    of at most 23 for 500 jobs, 4 for 100,000."""
     n = last_job + 1
     levels = max(1, math.ceil(math.log(n, 32)))
     fanout = max(2, math.ceil(n ** (1.0 / levels)))

@@ -435,3 +435,15 @@ def test_inputs_create_rejects(arrival, size, field):
 def test_validate_inputs_wrong_length(edge3):
     with pytest.raises(ValueError, match="num_jobs"):
         edge3.env.validate_inputs(Inputs.create([0.0, 1.0], [1.0, 1.0]), edge3.params)
+
+
+@pytest.mark.parametrize("num_jobs", [1, 2, 7, 33, 500, 1025])
+def test_binary_and_kary_finishing_interval_searches_agree(num_jobs):
+    from envs.load_balance import _binary_search, _kary_search
+
+    rng = np.random.default_rng(num_jobs)
+    arrival = jnp.asarray(np.cumsum(rng.exponential(1.0, num_jobs)) // 0.5 * 0.5, jnp.float32)
+    jobs = jnp.asarray(rng.integers(0, num_jobs, 64), jnp.int32)
+    sojourn = jnp.asarray(rng.choice([0.0, 0.5, 1.0, 3.0, 20.0, 1e4], 64), jnp.float32)
+    search = lambda f: jax.vmap(lambda j, s: f(arrival, j, s, num_jobs - 1))(jobs, sojourn)
+    np.testing.assert_array_equal(search(_binary_search), search(_kary_search))
