@@ -12,6 +12,7 @@ match the reference's on the same input sequences (the ``max_return_rel_diff`` c
     python benchmarks/env_throughput.py                       # load_balance, SEPT, 1..16384
     python benchmarks/env_throughput.py --env load_balance_2 --policy join_shortest_queue
     python benchmarks/env_throughput.py --quick --json        # small batches, few repeats
+    python benchmarks/env_throughput.py --env abr --quick     # ABR, buffer-based, 490 chunks
 
 Runs unchanged on whatever ``jax.devices()[0]`` is (CPU or GPU). Another env joins by adding
 an ``EnvBench`` (its JAX policies and a reference runner) to ``BENCHES``.
@@ -54,6 +55,7 @@ class EnvBench:
     reference: ReferenceRunner
     default_policy: str
     random_policies: tuple[str, ...] = ("uniform_random",)  # no return cross-check for these
+    length_param: str = "num_jobs"  # the env parameter that --episode-length overrides
 
 
 def run_load_balance_reference(env, params, inputs, policy: str, seed: int) -> tuple[float, int]:
@@ -71,6 +73,48 @@ def run_load_balance_reference(env, params, inputs, policy: str, seed: int) -> t
     return math.fsum(rewards), len(rewards)
 
 
+def abr_uniform_random(key, obs, state, params) -> jax.Array:
+    return jax.random.randint(key, (), 0, params.num_bitrates, dtype=jnp.int32)
+
+
+def abr_policies(name: str) -> dict[str, heuristics.Policy]:
+    return {**heuristics.for_env(name), "uniform_random": abr_uniform_random}
+
+
+def run_abr_reference(env, params, inputs, policy: str, seed: int) -> tuple[float, int]:
+    from tests.reference import abr as ref
+
+    n = int(inputs.length)
+    model = (
+        "chunk_duration_s",
+        "buffer_cap_s",
+        "drain_quantum_s",
+        "link_rtt_s",
+        "packet_payload_portion",
+        "rebuffer_penalty",
+        "smoothness_penalty",
+    )
+    sim = ref.ReferenceABR(
+        np.asarray(inputs.time_s, np.float64)[:n].tolist(),
+        np.asarray(inputs.bandwidth_mbps, np.float64)[:n].tolist(),
+        float(inputs.start_s),
+        np.asarray(params.chunk_bytes, np.float64).tolist(),
+        np.asarray(params.bitrates_kbps, np.float64).tolist(),
+        **{name: float(getattr(params, name)) for name in model},
+    )
+    if policy == "uniform_random":
+        rng = random.Random(seed)
+        pick = lambda sim: rng.randrange(len(sim.bitrates_mbps))
+    elif policy == "robust_mpc":
+        pick = lambda sim: ref.robust_mpc(sim)[0]
+    else:
+        pick = ref.HEURISTICS[policy]
+    rewards = []
+    while not sim.done:
+        rewards.append(sim.step(pick(sim))["reward"])
+    return math.fsum(rewards), len(rewards)
+
+
 BENCHES: dict[str, EnvBench] = {
     "load_balance": EnvBench(
         heuristics.for_env, run_load_balance_reference, "shortest_expected_processing_time"
@@ -78,6 +122,9 @@ BENCHES: dict[str, EnvBench] = {
     "load_balance_2": EnvBench(
         heuristics.for_env, run_load_balance_reference, "shortest_expected_processing_time"
     ),
+    # robust_mpc works too (--policy robust_mpc), but its reference enumerates the 6**5 plans
+    # of every chunk in Python: ~15 ms a chunk, ~8 s a 490-chunk episode.
+    "abr": EnvBench(abr_policies, run_abr_reference, "buffer_based", length_param="num_chunks"),
 }
 
 DEFAULT_BATCH_SIZES = tuple(4**i for i in range(8))  # 1, 4, ..., 16384
@@ -150,7 +197,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--policy", default=None, help="a heuristic of envs.heuristics for the env")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=None)
     p.add_argument("--max-batch", type=int, default=None, help="drop larger batch sizes")
-    p.add_argument("--num-jobs", type=int, default=None, help="episode length override")
+    p.add_argument(
+        "--episode-length",
+        "--num-jobs",
+        "--num-chunks",
+        dest="episode_length",
+        type=int,
+        default=None,
+        help="episode length override (load_balance: num_jobs, abr: num_chunks)",
+    )
     p.add_argument("--repeats", type=int, default=5, help="timed runs per batch size")
     p.add_argument("--max-seconds", type=float, default=20.0, help="timed runs stop after this")
     p.add_argument("--reference-seconds", type=float, default=2.0)
@@ -160,7 +215,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
 
     bench = BENCHES[args.env]
-    overrides = {} if args.num_jobs is None else {"num_jobs": args.num_jobs}
+    overrides = {} if args.episode_length is None else {bench.length_param: args.episode_length}
     env = envs.make(args.env, **overrides)
     params = env.default_params
     policies = bench.jax_policies(args.env)

@@ -116,8 +116,10 @@ class TrainConfig:
     """Seed of the test inputs; training never draws from its stream."""
     eval_every: int = 100
     """Evaluate on the test inputs every this many iterations."""
-    eval_mode: Literal["sample", "greedy"] = "greedy"
-    """Test with the policy's most likely action (greedy) or with actions sampled from it."""
+    eval_mode: Literal["sample", "greedy"] = "sample"
+    """Test with actions sampled from the policy (as Pensieve and Park test) or with its most
+    likely action. Greedy can mislead badly early on: on load_balance a near-uniform policy's
+    argmax sends similar jobs to the same slow server, scoring far below random."""
 
     # --- speed ---
     unroll: int = 1

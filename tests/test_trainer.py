@@ -77,6 +77,9 @@ def test_learning_smoke_a2c_beats_uniform_random_on_load_balance_2():
         eval_every=150,
         num_test_inputs=50,
         entropy_decay_iterations=300,
+        # On two equal servers the most likely action of a briefly trained policy already
+        # follows the shorter queue, while its samples are still close to coin flips.
+        eval_mode="greedy",
     )
     result = train(cfg)
     learned = result.evaluations["test_return"][-1].mean()
