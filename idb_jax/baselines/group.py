@@ -28,4 +28,4 @@ class GroupBaseline(Baseline):
         return None
 
     def values(self, state: None, batch: BaselineBatch) -> jax.Array:
-        return leave_one_out_mean(batch.returns)
+        return leave_one_out_mean(batch.returns * batch.mask)
