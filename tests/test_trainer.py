@@ -69,9 +69,12 @@ def test_test_inputs_come_from_a_stream_training_never_uses():
 
 
 def test_learning_smoke_a2c_beats_uniform_random_on_load_balance_2():
-    """Fails when learning is broken: about 30 s on a 2-core CPU."""
+    """Fails when learning is broken: about 15 s on a 2-core CPU. With the group baseline,
+    which needs no fitting, 300 iterations reliably halve the gap to the best policy (with
+    ``state`` how fast it starts to learn depends on the seed)."""
     cfg = TrainConfig(
         env="load_balance_2",
+        baseline="group",
         env_kwargs={"num_jobs": 100},
         num_iterations=300,
         eval_every=150,
