@@ -196,7 +196,7 @@ class Trainer:
         metrics = {
             "train_return": jnp.mean(episode_returns(traj)),
             "env_steps": jnp.sum(traj.mask),
-            "advantage_std": jnp.sqrt(jnp.sum(advantage**2) / jnp.maximum(jnp.sum(traj.mask), 1.0)),
+            "advantage_rms": jnp.sqrt(jnp.sum(advantage**2) / jnp.maximum(jnp.sum(traj.mask), 1.0)),
             **algo_metrics,
             **base_metrics,
         }
