@@ -95,7 +95,7 @@ class InputDrivenEnv(abc.ABC):
         """Per-decision features of the input sequence, ``f32[episode_length, F]``.
 
         Row ``t`` describes the exogenous input that drives decision ``t``; a baseline that
-        sees ``z_{t:}`` reads rows ``t`` onwards (the LSTM baseline of appendix F). The policy
+        sees ``z_{t:}`` reads rows ``t`` onwards (the LSTM baseline of appendix G). The policy
         never sees these.
         """
 

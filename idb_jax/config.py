@@ -1,6 +1,6 @@
 """``TrainConfig``: every hyperparameter of a run, validated on construction.
 
-Defaults are the paper's (appendix L) for the discrete environments: A2C, Adam at 1e-3,
+Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
 gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
 linearly from 1 to 0.001 over 10,000 iterations; the meta baseline adapts with 5 plain SGD
 steps at 1e-4 and learns at 1e-3. The dataclass is also the command line of ``train.py``

@@ -1,6 +1,6 @@
 """Policy and value networks (flax.linen); their parameters are plain pytrees.
 
-Appendix L: 2 hidden layers of 64 and 32 units with ReLU for the discrete environments, 128
+Appendix K: 2 hidden layers of 64 and 32 units with ReLU for the discrete environments, 128
 and 64 for the MuJoCo ones. A policy network outputs the parameters of its action
 distribution; the distribution's maths lives in ``Categorical`` and ``DiagonalGaussian``,
 which algorithms use without knowing which one they got.

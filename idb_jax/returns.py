@@ -38,7 +38,7 @@ def gae(
     """Generalized advantage estimation (Schulman et al. 2016, eq. 16) over the valid steps.
 
     With ``lam = 1`` this is ``discounted_returns - values``: the paper's setting (GAE off,
-    appendix L), under which any baseline, input-dependent or not, leaves the estimate
+    appendix K), under which any baseline, input-dependent or not, leaves the estimate
     unbiased (Theorem 1).
     """
     chex.assert_equal_shape([rewards, values, mask])

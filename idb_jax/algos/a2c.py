@@ -2,7 +2,7 @@
 
 Loss: ``-mean_t[log pi(a_t | s_t) * A_t] - beta_i * mean_t[H(pi(. | s_t))]`` over the valid
 steps, where ``A_t = G_t - b_t`` with any baseline ``b`` (Lemma 2 / equation 2 of the paper)
-and ``beta_i`` decays linearly over the iterations (appendix L). Adam.
+and ``beta_i`` decays linearly over the iterations (appendix K). Adam.
 """
 
 from __future__ import annotations

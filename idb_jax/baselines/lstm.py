@@ -1,9 +1,9 @@
-"""``lstm``: V(omega_t, z_{t:T}) with an LSTM over the future input sequence (appendix F).
+"""``lstm``: V(omega_t, z_{t:T}) with an LSTM over the future input sequence (appendix G).
 
 An LSTM runs backwards over the input features of the sequence (``env.input_features``,
 rows ``T-1`` down to ``0``), so its state at step ``t`` summarizes ``z_{t:}``; an MLP maps the
 observation concatenated with that state to the value. It is input-dependent but sees no
-rollout's actions, so it is unbiased (Theorem 1); appendix F reports that it learns too
+rollout's actions, so it is unbiased (Theorem 1); appendix G reports that it learns too
 slowly to help much, which ``benchmarks/reproduce_load_balance.py`` lets you check.
 """
 
