@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -31,7 +30,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from idb_jax import TrainConfig, Trainer, TrainResult, train  # noqa: E402
+from benchmarks.reproduce_common import baseline_config, train_baseline  # noqa: E402
 from idb_jax.plots import learning_curves  # noqa: E402
 
 ENV = "abr"
@@ -41,33 +40,6 @@ REFERENCE_HEURISTIC = "robust_mpc"  # the best heuristic, the one the paper's fi
 
 
 # --- env-agnostic pieces: reproduce_load_balance.py could share them ---------------------------
-def train_baseline(cfg: TrainConfig) -> tuple[dict, dict[str, np.ndarray], Trainer, TrainResult]:
-    """One vmapped multi-seed run: its record for the JSON, the heuristics' test returns on the
-    same test inputs (``[num_test_inputs]`` each), the trainer and the ``TrainResult``."""
-    trainer = Trainer(cfg)
-    t0 = time.perf_counter()
-    result = train(cfg, trainer=trainer)
-    seconds = time.perf_counter() - t0
-    iterations = result.evaluations["iteration"]
-    # [S, E, inputs], also when num_seeds == 1 (where train() drops the seed axis)
-    test = np.asarray(result.evaluations["test_return"]).reshape(
-        cfg.num_seeds, len(iterations), cfg.num_test_inputs
-    )
-    per_seed = test.mean(-1)
-    final = per_seed[:, -1]
-    record = {
-        "iteration": iterations.tolist(),
-        "env_steps": (iterations * trainer.steps_per_iteration).tolist(),
-        "test_return_per_seed": per_seed.tolist(),
-        "final_test_return_per_input": test[:, -1].tolist(),
-        "final_mean": float(final.mean()),
-        "final_std_over_seeds": float(final.std()),
-        "best_mean": float(per_seed.mean(0).max()),
-        "seconds": seconds,
-    }
-    return record, result.heuristics, trainer, result
-
-
 def percent_gain(value: float, reference: float | None) -> float | None:
     """``100 * (value - reference) / |reference|`` (None without a nonzero reference)."""
     if reference is None or reference == 0:
@@ -94,17 +66,7 @@ def run(args) -> dict:
         env_kwargs["num_chunks"] = args.num_chunks
     out: dict = {"figure": FIGURE, "env_kwargs": env_kwargs, "baselines": {}, "heuristics": None}
     for baseline in args.baselines:
-        cfg = TrainConfig(
-            env=ENV,
-            env_kwargs=env_kwargs,
-            baseline=baseline,
-            seed=args.seed,
-            num_seeds=args.seeds,
-            num_iterations=args.iterations,
-            eval_every=args.eval_every,
-            entropy_decay_iterations=args.iterations,
-            num_test_inputs=100,
-        )
+        cfg = baseline_config(ENV, env_kwargs, baseline, args)
         record, heuristics, trainer, _ = train_baseline(cfg)
         out["baselines"][baseline] = record
         if out["heuristics"] is None:  # the same test inputs in every run: keep the first

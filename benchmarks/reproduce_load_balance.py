@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -30,7 +29,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
+from benchmarks.reproduce_common import baseline_config, train_baseline  # noqa: E402
+from idb_jax import Trainer  # noqa: E402
 from idb_jax.plots import learning_curves, policy_heatmaps  # noqa: E402
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
@@ -54,41 +54,20 @@ def run_env(env: str, args) -> dict:
     out = {"baselines": {}, "heuristics": None, "figure": FIGURES.get(env, env)}
     grids = {}
     for baseline in args.baselines:
-        cfg = TrainConfig(
-            env=env,
-            env_kwargs=env_kwargs,
-            baseline=baseline,
-            seed=args.seed,
-            num_seeds=args.seeds,
-            num_iterations=args.iterations,
-            eval_every=args.eval_every,
-            entropy_decay_iterations=args.iterations,
-            num_test_inputs=100,
-        )
-        trainer = Trainer(cfg)
-        t0 = time.perf_counter()
-        result = train(cfg, trainer=trainer)
-        seconds = time.perf_counter() - t0
-        test = np.asarray(result.evaluations["test_return"])  # [S, E, inputs]
-        per_seed = test.mean(-1)
-        steps = result.evaluations["iteration"] * trainer.steps_per_iteration
-        final = per_seed[:, -1]
-        out["baselines"][baseline] = {
-            "env_steps": steps.tolist(),
-            "test_return_per_seed": per_seed.tolist(),
-            "final_mean": float(final.mean()),
-            "final_std_over_seeds": float(final.std()),
-            "best_mean": float(per_seed.mean(0).max()),
-            "seconds": seconds,
-        }
+        cfg = baseline_config(env, env_kwargs, baseline, args)
+        record, heuristics, trainer, result = train_baseline(cfg)
+        out["baselines"][baseline] = record
+        final_mean, final_std = record["final_mean"], record["final_std_over_seeds"]
         if out["heuristics"] is None:
-            out["heuristics"] = {k: float(v.mean()) for k, v in result.heuristics.items()}
+            out["heuristics"] = {k: float(v.mean()) for k, v in heuristics.items()}
         if env == "load_balance_2":
-            first_seed = jax.tree.map(lambda x: x[0], result.params)
-            grids[baseline], extent = heatmap(trainer, first_seed)
+            params = result.params
+            if cfg.num_seeds > 1:
+                params = jax.tree.map(lambda x: x[0], params)
+            grids[baseline], extent = heatmap(trainer, params)
         print(
-            f"  {env} {baseline:6} final test return {final.mean():12.1f} +- {final.std():9.1f}"
-            f"  ({seconds:.0f} s)",
+            f"  {env} {baseline:6} final test return {final_mean:12.1f} +- {final_std:9.1f}"
+            f"  ({record['seconds']:.0f} s)",
             file=sys.stderr,
             flush=True,
         )

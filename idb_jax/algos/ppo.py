@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from idb_jax.algos.a2c import make_optimizer
-from idb_jax.algos.base import Algorithm, PolicyBatch
+from idb_jax.algos.a2c import A2C
+from idb_jax.algos.base import PolicyBatch
 from idb_jax.baselines.base import masked_mean
 
 
@@ -42,23 +42,18 @@ def minibatches(key: jax.Array, batch: PolicyBatch, num: int) -> PolicyBatch:
     return jax.tree.map(lambda x: x[index], flat)
 
 
-class PPO(Algorithm):
+class PPO(A2C):
+    """A2C's optimizer and entropy schedule, PPO's clipped loss and epochs of minibatches."""
+
     name = "ppo"
 
     def __init__(self, policy_net: Any, dist: Any, cfg: Any):
-        self.policy_net, self.dist = policy_net, dist
-        self.optimizer = make_optimizer(cfg.learning_rate, cfg.max_grad_norm)
-        self.entropy_weight = optax.linear_schedule(
-            cfg.entropy_start, cfg.entropy_end, cfg.entropy_decay_iterations
-        )
+        super().__init__(policy_net, dist, cfg)
         self.clip = cfg.ppo_clip
         self.epochs, self.num_minibatches = cfg.ppo_epochs, cfg.ppo_minibatches
         # The shuffle depends on (seed, iteration) only, never on the data, so it adds no bias
         # and keeps runs reproducible without a key in the algorithm interface.
         self.seed = cfg.seed
-
-    def init(self, policy_params: Any) -> optax.OptState:
-        return self.optimizer.init(policy_params)
 
     def loss(self, params: Any, batch: PolicyBatch, beta: jax.Array):
         out = self.policy_net.apply(params, batch.obs)

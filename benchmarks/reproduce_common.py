@@ -1,0 +1,53 @@
+"""What the paper-reproduction scripts share: one vmapped multi-seed run per baseline."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from idb_jax import TrainConfig, Trainer, TrainResult, train
+
+
+def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> TrainConfig:
+    """The paper's A2C for one baseline, ``args.seeds`` seeds, the entropy decayed over the
+    run's own iterations, tested on 100 unseen inputs every ``args.eval_every`` iterations."""
+    return TrainConfig(
+        env=env,
+        env_kwargs=env_kwargs,
+        baseline=baseline,
+        seed=args.seed,
+        num_seeds=args.seeds,
+        num_iterations=args.iterations,
+        eval_every=args.eval_every,
+        entropy_decay_iterations=args.iterations,
+        num_test_inputs=100,
+    )
+
+
+def train_baseline(cfg: TrainConfig) -> tuple[dict, dict[str, np.ndarray], Trainer, TrainResult]:
+    """One vmapped multi-seed run: its record for the JSON, the heuristics' test returns on the
+    same test inputs (``[num_test_inputs]`` each), the trainer and the ``TrainResult``."""
+    trainer = Trainer(cfg)
+    t0 = time.perf_counter()
+    result = train(cfg, trainer=trainer)
+    seconds = time.perf_counter() - t0
+    iterations = result.evaluations["iteration"]
+    # [S, E, inputs], also when num_seeds == 1 (where train() drops the seed axis)
+    test = np.asarray(result.evaluations["test_return"]).reshape(
+        cfg.num_seeds, len(iterations), cfg.num_test_inputs
+    )
+    per_seed = test.mean(-1)
+    final = per_seed[:, -1]
+    record = {
+        "iteration": iterations.tolist(),
+        "env_steps": (iterations * trainer.steps_per_iteration).tolist(),
+        "test_return_per_seed": per_seed.tolist(),
+        "final_test_return_per_input": test[:, -1].tolist(),
+        "final_mean": float(final.mean()),
+        "final_std_over_seeds": float(final.std()),
+        "best_mean": float(per_seed.mean(0).max()),
+        "seconds": seconds,
+    }
+    return record, result.heuristics, trainer, result
