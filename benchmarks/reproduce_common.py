@@ -23,6 +23,7 @@ def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> Tra
         eval_every=args.eval_every,
         entropy_decay_iterations=args.iterations,
         num_test_inputs=100,
+        eval_mode=getattr(args, "eval_mode", "sample"),
     )
 
 

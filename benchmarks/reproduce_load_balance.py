@@ -107,6 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--iterations", type=int, default=10_000)
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--num-jobs", type=int, default=None, help="episode length override")
+    parser.add_argument("--eval-mode", choices=("sample", "greedy"), default="sample")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="300 iterations of 100-job episodes")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
