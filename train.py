@@ -1,19 +1,57 @@
 """Train a policy from the shell: ``python train.py --env load_balance --baseline meta``.
 
-Every field of ``idb_jax.TrainConfig`` is a flag (``--help`` lists them with defaults). At the
-end it prints the test reward of the learned policy next to the heuristics' on the same unseen
-inputs.
+Every field of ``idb_jax.TrainConfig`` is a flag (``--help`` lists them with defaults), plus
+the run options below. Each run writes a run folder (config, metrics as JSONL and CSV,
+evaluations, checkpoints, plots; see ``idb_jax.runs``) and prints where it is; at the end it
+prints the test reward of the learned policy next to the heuristics' on the same unseen inputs.
+
+    python train.py --env load_balance_2 --baseline group --num-seeds 3
+    python train.py --save-config my.json --baseline meta      # write a config, run nothing
+    python train.py --config my.json --seed 7                  # run it, overriding a field
+    python train.py --resume runs/load_balance-a2c-meta-...    # continue a stopped run
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
-import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
 
-from idb_jax import TrainConfig, train
+from idb_jax import TrainConfig
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    config: Path | None = None
+    """Start from the TrainConfig in this JSON file (e.g. a run's config.json); flags given
+    alongside override its fields."""
+    save_config: Path | None = None
+    """Write the config (after the flags) to this JSON file and exit without training."""
+    resume: Path | None = None
+    """Continue the run in this folder from its last checkpoint, with its config.json; the
+    only flag that may change is --num-iterations (to extend the run)."""
+    run_dir: Path | None = None
+    """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
+    runs_root: Path = Path("runs")
+    """Where new run folders go when --run-dir is not given."""
+    checkpoint_every: int = 1
+    """Checkpoint every this many evaluations (each eval_every iterations); the last
+    iteration is always checkpointed."""
+    tensorboard: bool = False
+    """Also log to RUN/tensorboard (needs pip install -e '.[tensorboard]')."""
+    progress: Literal["auto", "bar", "lines", "none"] = "auto"
+    """auto: a progress bar on a terminal, one line per evaluation otherwise."""
+
+
+@dataclass(frozen=True)
+class Command:
+    cfg: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    run: Annotated[RunOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=RunOptions)
 
 
 def report(cfg: TrainConfig, result) -> str:
@@ -22,28 +60,95 @@ def report(cfg: TrainConfig, result) -> str:
     rows += [(name, r.mean(), r.std()) for name, r in result.heuristics.items()]
     rows.sort(key=lambda r: -r[1])
     width = max(len(r[0]) for r in rows)
-    lines = [f"test reward on {cfg.num_test_inputs} unseen input sequences of {cfg.env}:"]
+    seeds = f", {cfg.num_seeds} seeds" if cfg.num_seeds > 1 else ""
+    lines = [f"test reward on {cfg.num_test_inputs} unseen input sequences of {cfg.env}{seeds}:"]
     lines += [f"  {'':{width}}  {'mean':>14}  {'std':>12}"]
     lines += [f"  {name:{width}}  {mean:14.1f}  {std:12.1f}" for name, mean, std in rows]
+    if cfg.num_seeds > 1:
+        per_seed = final.mean(-1)
+        lines += [
+            f"  policy mean over seeds {per_seed.mean():.1f}, std over seeds {per_seed.std():.1f}"
+        ]
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(TrainConfig, args=argv, description=__doc__)
-    start = time.time()
+def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
+    """Flags over a config file (or a resumed run's config) over the defaults; checks that
+    a resume changes nothing but ``num_iterations``."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config", type=Path)
+    pre.add_argument("--resume", type=Path)
+    known, _ = pre.parse_known_args(argv)
+    base = TrainConfig()
+    if known.resume is not None:
+        config = known.resume / "config.json"
+        if not config.is_file():
+            raise FileNotFoundError(f"cannot resume {known.resume}: it has no config.json")
+        base = TrainConfig.load(config)
+    elif known.config is not None:
+        base = TrainConfig.load(known.config)
+    cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=__doc__)
+    cfg, run = cmd.cfg, cmd.run
+    if run.resume is not None:
+        changed = {k: v for k, v in base.differences(cfg).items() if k != "num_iterations"}
+        if changed:
+            listed = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changed.items())
+            raise ValueError(
+                f"--resume continues {run.resume} with its own config; only --num-iterations "
+                f"may change, but these differ: {listed}"
+            )
+        if run.config is not None or run.run_dir is not None:
+            raise ValueError("--resume takes the run's folder and config; drop --config/--run-dir")
+    if run.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {run.checkpoint_every}")
+    return cfg, run
 
-    def progress(iteration: int, info: dict) -> None:
-        rate = info["env_steps"] / max(time.time() - start, 1e-9)
-        print(
-            f"iteration {iteration:6d}/{cfg.num_iterations}  train return "
-            f"{info['train_return']:12.1f}  test return {info['test_return']:12.1f}  "
-            f"{rate:10.0f} env steps/s",
-            flush=True,
+
+def main(argv: list[str] | None = None) -> int:
+    from idb_jax import train
+    from idb_jax.checkpoint import CheckpointMismatch
+    from idb_jax.progress import Progress
+    from idb_jax.runs import check_writable, default_run_dir
+    from idb_jax.sharding import maybe_initialize_distributed
+    from idb_jax.trainer import TrainingDiverged
+
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg, run = parse(argv)
+        if run.save_config is not None:
+            print(f"config written to {cfg.save(run.save_config)}")
+            return 0
+        run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
+        check_writable(run_dir)
+    except (ValueError, FileNotFoundError, PermissionError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    maybe_initialize_distributed()
+    verb = "resuming" if run.resume else "run folder"
+    print(f"{verb}: {run_dir}", flush=True)
+    progress = Progress(cfg.num_iterations, run.progress)
+    try:
+        result = train(
+            cfg,
+            progress_fn=progress,
+            run_dir=run_dir,
+            resume=run.resume is not None,
+            checkpoint_every=run.checkpoint_every,
+            tensorboard=run.tensorboard,
         )
-
-    result = train(cfg, progress_fn=progress)
+    except (CheckpointMismatch, FileNotFoundError, TrainingDiverged) as e:
+        progress.close()
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        progress.close()
+        print(f"\ninterrupted; continue with: python train.py --resume {run_dir}", file=sys.stderr)
+        return 130
+    progress.close()
     print(report(cfg, result))
+    print(f"run folder: {run_dir} (plots: python -m idb_jax.plot {run_dir})")
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main())

@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -30,23 +29,10 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from benchmarks.reproduce_common import baseline_config, train_baseline  # noqa: E402
-from idb_jax import Trainer  # noqa: E402
-from idb_jax.plots import learning_curves, policy_heatmaps  # noqa: E402
+from idb_jax.plots import learning_curves, policy_grid, policy_heatmaps  # noqa: E402
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
 FIGURES = {"load_balance_2": "figure 2b (right)", "load_balance": "figure 5 (left)"}
-
-
-def heatmap(trainer: Trainer, params, size: int = 41) -> tuple[np.ndarray, list[float]]:
-    """P(server 1) over a (q1, q2) grid of work left, at the mean job size."""
-    policy_params, stats = params
-    job = float(trainer.env_params.mean_job_size)
-    top = 4 * job
-    q = np.linspace(0, top, size)
-    q1, q2 = np.meshgrid(q, q)  # rows: q2, columns: q1
-    obs = jnp.stack([jnp.full(q1.shape, job), q1, q2], axis=-1).astype(jnp.float32)
-    logits = trainer.policy_net.apply(policy_params, stats.normalize(obs))
-    return np.asarray(jax.nn.softmax(logits)[..., 0]), [0.0, top, 0.0, top]
 
 
 def run_env(env: str, args) -> dict:
@@ -64,7 +50,7 @@ def run_env(env: str, args) -> dict:
             params = result.params
             if cfg.num_seeds > 1:
                 params = jax.tree.map(lambda x: x[0], params)
-            grids[baseline], extent = heatmap(trainer, params)
+            grids[baseline], extent = policy_grid(trainer, params)
         print(
             f"  {env} {baseline:6} final test return {final_mean:12.1f} +- {final_std:9.1f}"
             f"  ({record['seconds']:.0f} s)",

@@ -10,8 +10,35 @@ steps at 1e-4 and learns at 1e-3. The dataclass is also the command line of ``tr
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import tempfile
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tyro
+
+
+def _json_dict(args: list[str]) -> dict[str, Any]:
+    try:
+        value = json.loads(args[0])
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"--env-kwargs must be a JSON object, e.g. '{{\"num_jobs\": 100}}': {e}"
+        ) from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object, got {args[0]!r}")
+    return value
+
+
+_JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1,
+    metavar="JSON",
+    instance_from_str=_json_dict,
+    is_instance=lambda x: isinstance(x, dict),
+    str_from_instance=lambda x: [json.dumps(x)],
+)
 
 
 @dataclass(frozen=True)
@@ -25,8 +52,9 @@ class TrainConfig:
     """Baseline: state (V(s)), group (leave-one-out mean over rollouts of the same input),
     multi (N value networks for N fixed inputs), meta (MAML meta value network), lstm
     (V(s, z_{t:}) with an LSTM over the future inputs)."""
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Overrides of the environment's default parameters, e.g. {"num_jobs": 100}."""
+    env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
+    """Overrides of the environment's default parameters, as JSON on the command line, e.g.
+    --env-kwargs '{"num_jobs": 100}'."""
     seed: int = 0
     """Training seed (policy init, inputs, actions)."""
     num_seeds: int = 1
@@ -134,6 +162,77 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+    # --- files ---
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able values, every field (so a saved file documents the whole run)."""
+        return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
+        """The inverse of ``to_dict``; missing fields take their defaults, unknown ones are an
+        error (a typo in a config file must not be silently ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(
+                f"unknown TrainConfig field(s) {', '.join(unknown)}; the fields are: "
+                f"{', '.join(sorted(names))}"
+            )
+        values = dict(values)
+        if isinstance(values.get("hidden_sizes"), list):
+            values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        return cls(**values)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the config as JSON, atomically (a crash never leaves half a file)."""
+        return write_atomic(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} does not exist")
+        try:
+            values = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"config file {path} is not valid JSON: {e}") from None
+        if not isinstance(values, dict):
+            raise ValueError(f"config file {path} must hold a JSON object of TrainConfig fields")
+        return cls.from_dict(values)
+
+    def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
+        """``{field: (self's value, other's value)}`` for the fields that differ."""
+        a, b = self.to_dict(), other.to_dict()
+        return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    return value
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so
+    readers (and a resumed run after a crash) see the old file or the new one, never a torn one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
 
 
 def _check(ok: bool, message: str) -> None:

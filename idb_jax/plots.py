@@ -1,5 +1,6 @@
 """Figures in the paper's style: learning curves with one standard deviation shaded and the
-heuristics as horizontal lines, and the ``load_balance_2`` policy heatmap (figure 2c)."""
+heuristics as horizontal lines, the ``load_balance_2`` policy heatmap (figure 2c), the
+policy-gradient variance of each baseline, and an ``abr`` session timeline."""
 
 from __future__ import annotations
 
@@ -45,6 +46,79 @@ def learning_curves(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def policy_grid(trainer, params, size: int = 41) -> tuple[np.ndarray, list[float]]:
+    """``load_balance_2``: P(server 1) over a (q1, q2) grid of work left, at the mean job size;
+    ``params`` is ``(policy_params, obs_stats)`` of one seed."""
+    import jax
+    import jax.numpy as jnp
+
+    policy_params, stats = params
+    job = float(trainer.env_params.mean_job_size)
+    top = 4 * job
+    q = np.linspace(0, top, size)
+    q1, q2 = np.meshgrid(q, q)  # rows: q2, columns: q1
+    obs = jnp.stack([jnp.full(q1.shape, job), q1, q2], axis=-1).astype(jnp.float32)
+    logits = trainer.policy_net.apply(policy_params, stats.normalize(obs))
+    return np.asarray(jax.nn.softmax(logits)[..., 0]), [0.0, top, 0.0, top]
+
+
+def pg_variance_bars(results: Mapping[str, Mapping[str, float]], path: str | Path) -> Path:
+    """``results[env][baseline]`` = variance (``benchmarks/pg_variance.py --json``): one panel
+    per environment, log scale, each bar labelled with its ratio to the state baseline."""
+    fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 3.4), squeeze=False)
+    for ax, (env, variances) in zip(axes[0], results.items(), strict=True):
+        names = [n for n in variances if isinstance(variances[n], int | float)]
+        values = [variances[n] for n in names]
+        ax.bar(names, values, color=[COLORS.get(n, "0.5") for n in names])
+        ax.set_yscale("log")
+        ax.set_title(env, fontsize=9)
+        ax.set_ylabel("variance of the gradient estimate")
+        state = variances.get("state")
+        for i, v in enumerate(values):
+            if state:
+                ax.annotate(f"{state / v:.1f}x", (i, v), ha="center", va="bottom", fontsize=7)
+        ax.tick_params(axis="x", labelsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def abr_timeline(
+    info: Mapping[str, np.ndarray], bandwidth: tuple[np.ndarray, np.ndarray], path: str | Path
+) -> Path:
+    """One ``abr`` session: bitrate chosen and bandwidth over wall time, and the buffer.
+    ``info`` holds the per-chunk ``wall_time_s``, ``bitrate_kbps``, ``buffer_s``,
+    ``rebuffer_s``; ``bandwidth`` is the trace's (time, Mbps) over the same wall times."""
+    t = np.asarray(info["wall_time_s"])
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.0, 4.8), sharex=True)
+    top.step(bandwidth[0], bandwidth[1], where="post", color="0.6", lw=1.0, label="bandwidth")
+    top.step(
+        t,
+        np.asarray(info["bitrate_kbps"]) / 1000,
+        where="post",
+        color="tab:blue",
+        lw=1.4,
+        label="bitrate",
+    )
+    top.set_ylabel("Mbps")
+    top.legend(fontsize=7, loc="upper right")
+    bottom.plot(t, info["buffer_s"], color="tab:green", lw=1.2, label="buffer")
+    stalls = np.asarray(info["rebuffer_s"]) > 0
+    bottom.scatter(t[stalls], np.zeros(stalls.sum()), color="tab:red", s=8, label="rebuffering")
+    bottom.set_ylabel("buffer (s)")
+    bottom.set_xlabel("wall time (s)")
+    bottom.legend(fontsize=7, loc="upper right")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=130)

@@ -12,7 +12,9 @@ a leading seed axis of the train state.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -29,6 +31,7 @@ from idb_jax.networks import make_policy
 from idb_jax.normalization import Identity, RunningStats
 from idb_jax.returns import discounted_returns, gae
 from idb_jax.rollout import Trajectory, episode_returns, rollout, rollout_inputs
+from idb_jax.sharding import Plan
 
 # Independent streams for training and testing, whatever the seeds: training keys all derive
 # from fold_in(key(seed), TRAIN_STREAM), test inputs from fold_in(key(test_seed), TEST_STREAM).
@@ -75,6 +78,7 @@ class Trainer:
         )
         self.steps_per_iteration = cfg.rollouts_per_iteration * self.spec.episode_length
         self.traces = 0  # how many times the training chunk was traced (compiled)
+        self.placement = Plan(None, None)  # set by train() to spread the rollouts over devices
 
     # --- state ----------------------------------------------------------------------------
     def init(self, key: jax.Array) -> TrainState:
@@ -142,6 +146,7 @@ class Trainer:
         cfg = self.cfg
         k_inputs, k_roll, k_base = jax.random.split(key, 3)
         inputs, index = self.training_inputs(state, k_inputs)
+        inputs = self.placement.constrain_inputs(inputs)
         behaviour = self.policy(state.policy_params, state.obs_stats)
         traj = rollout_inputs(
             self.env,
@@ -220,8 +225,12 @@ class Trainer:
         return self.evaluate_policy(policy, test_inputs)
 
     # --- chunks of iterations -----------------------------------------------------------------
-    def chunk(self, state: TrainState, test_inputs: Any) -> tuple[TrainState, dict, jax.Array]:
-        """``eval_every`` iterations (those past ``num_iterations`` are skipped), then a test."""
+    def chunk(
+        self, state: TrainState, test_inputs: Any
+    ) -> tuple[TrainState, dict, jax.Array, dict]:
+        """``eval_every`` iterations (those past ``num_iterations`` are skipped), then a test.
+        Also returns, per iteration, whether each part of the new state is finite (the
+        divergence guard of ``train``)."""
         self.traces += 1
         total = self.cfg.num_iterations
 
@@ -229,10 +238,27 @@ class Trainer:
             new, metrics = self.iteration(state)
             keep = state.iteration < total
             new = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, state)
-            return new, metrics
+            return new, (metrics, finite_parts(new))
 
-        state, metrics = jax.lax.scan(body, state, None, length=self.cfg.eval_every)
-        return state, metrics, self.evaluate(state, test_inputs)
+        state, (metrics, finite) = jax.lax.scan(body, state, None, length=self.cfg.eval_every)
+        return state, metrics, self.evaluate(state, test_inputs), finite
+
+
+STATE_PARTS = ("policy_params", "algo_state", "obs_stats", "baseline_state")
+
+
+def finite_parts(state: TrainState) -> dict[str, jax.Array]:
+    """``{part: all its floating-point values are finite}`` for the learned parts of a state."""
+
+    def finite(tree):
+        leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves] or [jnp.array(True)]))
+
+    return {name: finite(getattr(state, name)) for name in STATE_PARTS}
+
+
+class TrainingDiverged(FloatingPointError):
+    """A metric or a learned parameter became NaN or infinite."""
 
 
 class TrainResult(NamedTuple):
@@ -241,6 +267,7 @@ class TrainResult(NamedTuple):
     evaluations: dict[str, np.ndarray]  # "iteration": [E], "test_return": [(S,) E, num_test]
     heuristics: dict[str, np.ndarray]  # heuristic name -> test returns [num_test_inputs]
     state: TrainState
+    run_dir: Path | None = None  # the run folder, when the run wrote one
 
 
 def seed_keys(cfg: TrainConfig) -> jax.Array:
@@ -255,51 +282,203 @@ def evaluate_heuristics(trainer: Trainer, test_inputs: Any) -> dict[str, np.ndar
     return out
 
 
+class History:
+    """What a run has measured so far, per seed: the per-iteration metrics and the test
+    returns of every evaluation. It is saved with each checkpoint, so a resumed run returns
+    the whole history."""
+
+    def __init__(self, arrays: dict[str, np.ndarray] | None = None):
+        arrays = arrays or {}
+        self.metrics = {
+            k.removeprefix("metrics/"): [v] for k, v in arrays.items() if k.startswith("metrics/")
+        }
+        self.eval_iteration = [int(i) for i in arrays.get("eval_iteration", [])]
+        self.test_return = list(np.moveaxis(arrays["test_return"], 1, 0)) if arrays else []
+
+    @property
+    def iterations(self) -> int:
+        return self.eval_iteration[-1] if self.eval_iteration else 0
+
+    def add_metrics(self, metrics: dict[str, np.ndarray]) -> None:
+        for k, v in metrics.items():
+            self.metrics.setdefault(k, []).append(v)
+
+    def add_evaluation(self, iteration: int, test_return: np.ndarray) -> None:
+        self.eval_iteration.append(iteration)
+        self.test_return.append(test_return)
+
+    def metric_arrays(self, num_iterations: int) -> dict[str, np.ndarray]:
+        return {k: np.concatenate(v, 1)[:, :num_iterations] for k, v in self.metrics.items()}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {f"metrics/{k}": v for k, v in self.metric_arrays(self.iterations).items()}
+        out["eval_iteration"] = np.asarray(self.eval_iteration)
+        out["test_return"] = np.stack(self.test_return, axis=1)
+        return out
+
+
+def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) -> tuple | None:
+    """``(iteration offset in the chunk, seed, quantity)`` of the first non-finite value."""
+    bad = []
+    for name, values in metrics.items():
+        seeds, iters = np.nonzero(~np.isfinite(values))
+        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
+    for name, ok in finite.items():
+        seeds, iters = np.nonzero(~ok)
+        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
+    return min(bad) if bad else None
+
+
+def _chunk_rows(
+    metrics: dict[str, np.ndarray], first: int, env_steps: float, num_iterations: int
+) -> tuple[list[dict], float]:
+    """Per-iteration log rows (means over seeds) of a chunk that starts after ``first``
+    iterations and ``env_steps`` steps per seed."""
+    rows = []
+    length = min(next(iter(metrics.values())).shape[1], num_iterations - first)
+    for i in range(length):
+        env_steps += float(np.mean(metrics["env_steps"][:, i]))
+        row = {"iteration": first + i + 1, "env_steps": env_steps}
+        row.update({k: float(np.mean(v[:, i])) for k, v in metrics.items() if k != "env_steps"})
+        rows.append(row)
+    return rows, env_steps
+
+
 def train(
     cfg: TrainConfig,
     progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
     trainer: Trainer | None = None,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
+    tensorboard: bool = False,
+    devices: list | None = None,
 ) -> TrainResult:
-    """Train ``cfg.num_seeds`` seeds in one program; ``progress_fn(iteration, info)`` is called
-    after every chunk of ``eval_every`` iterations with that chunk's metrics (means over the
-    chunk and the seeds) and the latest test return."""
+    """Train ``cfg.num_seeds`` seeds in one program.
+
+    ``progress_fn(iteration, info)`` is called after every chunk of ``eval_every`` iterations
+    with that chunk's metrics (means over the chunk and the seeds), ``test_return`` (the
+    latest test), ``env_steps`` (per seed, so far) and ``seconds`` (since the start).
+    ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
+    ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
+    checkpoint and ends where an uninterrupted run would. ``devices``: spread the seeds (or the
+    input sequences) over these devices (default: all; ``idb_jax.sharding``). A NaN or inf in
+    a metric or a parameter stops the run with ``TrainingDiverged``, naming the iteration and
+    the quantity; the run folder keeps the last good checkpoint.
+    """
     import envs.heuristics  # noqa: F401  (registers envs.heuristics for evaluate_heuristics)
+    from idb_jax import sharding
+    from idb_jax.checkpoint import Checkpointer
+    from idb_jax.runs import RunWriter
 
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
+    if resume and run_dir is None:
+        raise ValueError("resume=True needs run_dir, the folder of the run to continue")
+    start_time = time.perf_counter()
     trainer = trainer or Trainer(cfg)
-    test_inputs = trainer.test_inputs()
-    state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)))
-    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
-
-    evals = [np.asarray(evaluate(state, test_inputs))]
-    eval_iters = [0]
-    chunks = []
-    num_chunks = -(-cfg.num_iterations // cfg.eval_every)
-    for c in range(num_chunks):
-        state, metrics, test_returns = chunk(state, test_inputs)
-        metrics = jax.device_get(metrics)
-        chunks.append(metrics)
-        evals.append(np.asarray(test_returns))
-        done = min((c + 1) * cfg.eval_every, cfg.num_iterations)
-        eval_iters.append(done)
-        if progress_fn is not None:
-            summary = {k: float(np.mean(v)) for k, v in metrics.items()}
-            summary["test_return"] = float(np.mean(evals[-1]))
-            summary["env_steps"] = float(
-                np.sum(np.concatenate([m["env_steps"] for m in chunks], 1)[0])
+    placement = sharding.plan(cfg, devices)
+    trainer.placement = placement
+    writer = checkpoints = None
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        if resume and not (run_dir / "checkpoints").is_dir():
+            raise FileNotFoundError(
+                f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
             )
-            progress_fn(done, summary)
+        writer = RunWriter(run_dir, cfg, tensorboard=tensorboard)
+        checkpoints = Checkpointer(run_dir / "checkpoints")
 
-    metrics = {
-        k: np.concatenate([m[k] for m in chunks], axis=1)[:, : cfg.num_iterations]
-        for k in chunks[0]
+    test_inputs = placement.replicate(trainer.test_inputs())
+    init = jax.vmap(trainer.init)
+    if resume:
+        template = jax.eval_shape(init, seed_keys(cfg))
+        state, arrays = checkpoints.restore(template)
+        state, history = placement.place_state(state), History(arrays)
+    else:
+        state = placement.place_state(jax.jit(init)(seed_keys(cfg)))
+        history = History()
+    heuristics = evaluate_heuristics(trainer, test_inputs)
+    if writer is not None:
+        writer.start(heuristics, history.iterations if resume else None)
+
+    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)))
+    if not resume:
+        first_test = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))(state, test_inputs)
+        history.add_evaluation(0, np.asarray(first_test))
+        if writer is not None:
+            writer.log([], _evaluation_row(0, 0.0, history.test_return[-1]))
+            checkpoints.save(0, state, history.arrays())
+    env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
+    total = cfg.num_iterations
+    pending = chunk(state, test_inputs) if history.iterations < total else None
+    try:
+        while pending is not None:
+            new_state, metrics, test_returns, finite = pending
+            first = history.iterations
+            done = min(first + cfg.eval_every, total)
+            # Dispatch the next chunk before the host work on this one (logging, checkpoint),
+            # so the device never waits for the host.
+            pending = chunk(new_state, test_inputs) if done < total else None
+            metrics, test_returns, finite = jax.device_get((metrics, test_returns, finite))
+            bad = _first_bad(
+                {k: v[:, : done - first] for k, v in metrics.items()},
+                {k: v[:, : done - first] for k, v in finite.items()},
+            )
+            if bad is not None:
+                offset, seed, quantity = bad
+                where = ""
+                if checkpoints is not None:
+                    if checkpoints.latest() != first:
+                        checkpoints.save(first, state, history.arrays())
+                    where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
+                raise TrainingDiverged(
+                    f"training diverged at iteration {first + offset + 1} (seed "
+                    f"{cfg.seed + seed}): {quantity} became NaN or infinite{where}. Lower the "
+                    f"learning rates, set max_grad_norm, or check the inputs for NaN"
+                )
+            history.add_metrics(metrics)
+            history.add_evaluation(done, test_returns)
+            rows, env_steps = _chunk_rows(metrics, first, env_steps, total)
+            if writer is not None:
+                writer.log(rows, _evaluation_row(done, env_steps, test_returns))
+                if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
+                    checkpoints.save(done, new_state, history.arrays())
+            state = new_state
+            if progress_fn is not None:
+                summary = {k: float(np.mean(v[:, : done - first])) for k, v in metrics.items()}
+                summary["test_return"] = float(np.mean(test_returns))
+                summary["env_steps"] = env_steps
+                summary["seconds"] = time.perf_counter() - start_time
+                progress_fn(done, summary)
+    finally:
+        if writer is not None:
+            writer.close()
+            checkpoints.close()
+
+    metrics = history.metric_arrays(cfg.num_iterations)
+    evaluations = {
+        "iteration": np.asarray(history.eval_iteration),
+        "test_return": np.stack(history.test_return, axis=1),
     }
-    evaluations = {"iteration": np.asarray(eval_iters), "test_return": np.stack(evals, axis=1)}
     params = (state.policy_params, state.obs_stats)
     if cfg.num_seeds == 1:
         metrics = {k: v[0] for k, v in metrics.items()}
         evaluations["test_return"] = evaluations["test_return"][0]
         params = jax.tree.map(lambda x: x[0], params)
-    return TrainResult(
-        params, metrics, evaluations, evaluate_heuristics(trainer, test_inputs), state
-    )
+    if writer is not None:
+        from idb_jax.plot import plot_run
+
+        plot_run(run_dir)
+    return TrainResult(params, metrics, evaluations, heuristics, state, run_dir)
+
+
+def _evaluation_row(iteration: int, env_steps: float, test_returns: np.ndarray) -> dict:
+    per_seed = np.asarray(test_returns).mean(-1)
+    return {
+        "iteration": iteration,
+        "env_steps": env_steps,
+        "test_return_mean": float(per_seed.mean()),
+        "test_return_std": float(per_seed.std()),
+        "test_return_per_seed": per_seed.tolist(),
+    }

@@ -1,0 +1,92 @@
+"""Checkpoints of a training run with orbax: the train state of every seed and the history
+of metrics and evaluations so far, so that a resumed run continues the same RNG stream and
+ends with the same ``TrainResult`` an uninterrupted run would.
+
+A checkpoint is a flat dict of arrays (the train state's leaves in tree order, PRNG keys as
+their raw key data); the structure comes back from the run's own config (``Trainer.init``
+traced abstractly), so a checkpoint from another config is detected leaf by leaf. Orbax
+writes each step into a temporary folder and renames it when complete, so a crash mid-write
+leaves the previous checkpoint as the latest one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint on disk was written by a run with other shapes (another config)."""
+
+
+def _is_key(x: Any) -> bool:
+    return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _flatten_state(state: Any) -> dict[str, np.ndarray]:
+    leaves = jax.tree.leaves(state)
+    return {
+        f"{i:05d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+        for i, x in enumerate(leaves)
+    }
+
+
+def _unflatten_state(flat: dict[str, Any], template: Any, where: Path) -> Any:
+    leaves, treedef = jax.tree.flatten(template)
+    if len(flat) != len(leaves):
+        raise CheckpointMismatch(
+            f"the checkpoint in {where} holds {len(flat)} arrays but this config's train state "
+            f"has {len(leaves)}: it was written by a run with another algorithm, baseline or "
+            f"environment; resume it with its own config.json"
+        )
+    out = []
+    for i, like in enumerate(leaves):
+        value = np.asarray(flat[f"{i:05d}"])
+        want = jax.eval_shape(jax.random.key_data, like) if _is_key(like) else like
+        if value.shape != want.shape or value.dtype != want.dtype:
+            raise CheckpointMismatch(
+                f"the checkpoint in {where} does not match this config: array {i} has shape "
+                f"{value.shape} {value.dtype}, this config needs {want.shape} {want.dtype} "
+                f"(another network size, number of seeds, environment size or baseline?)"
+            )
+        out.append(jax.random.wrap_key_data(value) if _is_key(like) else jnp.asarray(value))
+    return jax.tree.unflatten(treedef, out)
+
+
+class Checkpointer:
+    """Save and restore ``(state, history)`` in ``folder``; keeps the latest ``keep``."""
+
+    def __init__(self, folder: str | Path, keep: int = 2):
+        self.folder = Path(folder).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        )
+        self.manager = ocp.CheckpointManager(self.folder, options=options)
+
+    def latest(self) -> int | None:
+        """Iterations done at the latest complete checkpoint (None: there is none)."""
+        return self.manager.latest_step()
+
+    def save(self, iteration: int, state: Any, history: dict[str, np.ndarray]) -> None:
+        item = {"state": _flatten_state(state), "history": dict(history)}
+        self.manager.save(iteration, args=ocp.args.StandardSave(item), force=True)
+        self.manager.wait_until_finished()
+
+    def restore(self, template: Any, iteration: int | None = None) -> tuple[Any, dict]:
+        """The state (structured like ``template``, e.g. ``jax.eval_shape`` of the init) and
+        the history of the checkpoint at ``iteration`` (default: the latest)."""
+        step = self.latest() if iteration is None else iteration
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {self.folder}")
+        item = self.manager.restore(step, args=ocp.args.StandardRestore())
+        state = _unflatten_state(dict(item["state"]), template, self.folder)
+        history = {k: np.asarray(v) for k, v in item["history"].items()}
+        return state, history
+
+    def close(self) -> None:
+        self.manager.close()

@@ -1,0 +1,178 @@
+"""Run folders: everything a run leaves behind, in one place a user can point tools at.
+
+::
+
+    runs/load_balance-a2c-meta-20261212-091500/
+        config.json         the TrainConfig (python train.py --config it runs it again)
+        metrics.jsonl       one line per iteration: iteration, env_steps, train metrics
+        metrics.csv         the same table as CSV
+        evaluations.jsonl   one line per evaluation: test return per seed, mean, std
+        heuristics.json     each heuristic's test return on the same test inputs
+        checkpoints/        orbax checkpoints (train state + history), see checkpoint.py
+        plots/              learning_curve.png (python -m idb_jax.plot RUN for more)
+        tensorboard/        when asked for
+
+Metric means are over seeds; per-seed histories live in the checkpoints. Every file is
+rewritten atomically or appended line by line, and a resumed run first cuts the logs back to
+its checkpoint, so they never hold iterations the train state does not.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from idb_jax.config import TrainConfig, write_atomic
+
+CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS = (
+    "config.json",
+    "metrics.jsonl",
+    "metrics.csv",
+    "evaluations.jsonl",
+    "heuristics.json",
+)
+
+
+def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
+    suffix = 1
+    while path.exists():
+        suffix += 1
+        path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}-{suffix}"
+    return path
+
+
+def check_writable(path: Path) -> None:
+    """Fail now, not after hours of training, when the run folder cannot be written."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise PermissionError(
+            f"cannot write the run folder {path}: {e.strerror or e}; choose a writable folder "
+            f"with --run-dir (or --runs-root)"
+        ) from None
+
+
+class RunWriter:
+    """Writes a run folder as training goes; ``tensorboard`` adds a TensorBoard log."""
+
+    def __init__(self, path: str | Path, cfg: TrainConfig, tensorboard: bool = False):
+        self.path = Path(path)
+        self.cfg = cfg
+        check_writable(self.path)
+        (self.path / "plots").mkdir(exist_ok=True)
+        self.tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                raise ImportError(
+                    "TensorBoard logging needs tensorboardX: pip install -e '.[tensorboard]'"
+                ) from None
+            self.tb = SummaryWriter(str(self.path / "tensorboard"))
+        self._columns: list[str] | None = None
+
+    def start(self, heuristics: dict[str, np.ndarray], resume_iteration: int | None) -> None:
+        """A new run writes its config and heuristics; a resumed one cuts its logs back."""
+        if resume_iteration is None:
+            self.cfg.save(self.path / CONFIG)
+            for name in (METRICS, METRICS_CSV, EVALUATIONS):
+                (self.path / name).unlink(missing_ok=True)
+        else:
+            self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
+            self._truncate(resume_iteration)
+        scores = {
+            k: {"mean": float(v.mean()), "std": float(v.std())} for k, v in heuristics.items()
+        }
+        write_atomic(self.path / HEURISTICS, json.dumps(scores, indent=2) + "\n")
+
+    def _truncate(self, iteration: int) -> None:
+        for name in (METRICS, EVALUATIONS):
+            rows = read_jsonl(self.path / name)
+            kept = "".join(json.dumps(r) + "\n" for r in rows if r["iteration"] <= iteration)
+            write_atomic(self.path / name, kept)
+        rows = read_jsonl(self.path / METRICS)
+        self._columns = list(rows[0]) if rows else None
+        write_atomic(self.path / METRICS_CSV, _csv(rows, self._columns) if rows else "")
+
+    def log(self, rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
+        """Append one chunk: its per-iteration ``rows`` and the evaluation that ends it."""
+        with open(self.path / METRICS, "a") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows)
+        if rows:
+            new = self._columns is None
+            self._columns = self._columns or list(rows[0])
+            text = _csv(rows, self._columns)
+            with open(self.path / METRICS_CSV, "a") as f:
+                f.write(text if new else text.split("\n", 1)[1])
+        with open(self.path / EVALUATIONS, "a") as f:
+            f.write(json.dumps(evaluation) + "\n")
+        if self.tb is not None:
+            for r in rows:
+                for k, v in r.items():
+                    if k not in ("iteration", "env_steps"):
+                        self.tb.add_scalar(f"train/{k}", v, r["env_steps"])
+            self.tb.add_scalar(
+                "test/return", evaluation["test_return_mean"], evaluation["env_steps"]
+            )
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The complete lines of a JSON-lines log (a line torn by a crash is dropped)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def load_run(path: str | Path) -> dict[str, Any]:
+    """A run folder's logs as arrays: ``config``, ``metrics`` (column -> [iterations]),
+    ``evaluations`` (``iteration``, ``env_steps`` [E], ``test_return`` [S, E]), ``heuristics``
+    (name -> mean test return)."""
+    path = Path(path)
+    if not (path / CONFIG).is_file():
+        raise FileNotFoundError(f"{path} is not a run folder (it has no {CONFIG})")
+    cfg = TrainConfig.load(path / CONFIG)
+    rows = read_jsonl(path / METRICS)
+    metrics = {k: np.asarray([r[k] for r in rows]) for k in (rows[0] if rows else {})}
+    evals = read_jsonl(path / EVALUATIONS)
+    evaluations = {
+        "iteration": np.asarray([e["iteration"] for e in evals]),
+        "env_steps": np.asarray([e["env_steps"] for e in evals]),
+        "test_return": np.asarray([e["test_return_per_seed"] for e in evals]).T,
+    }
+    heuristics_file = path / HEURISTICS
+    heuristics = (
+        {k: v["mean"] for k, v in json.loads(heuristics_file.read_text()).items()}
+        if heuristics_file.exists()
+        else {}
+    )
+    return {"config": cfg, "metrics": metrics, "evaluations": evaluations, "heuristics": heuristics}

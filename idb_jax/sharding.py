@@ -1,0 +1,84 @@
+"""Spreading a run over every device: the seed axis, or else the input-sequence axis.
+
+A run's work has two batch axes: the seeds (independent programs, vmapped) and, inside each
+seed, the n input sequences x k rollouts. With D devices, ``plan`` shards the seed axis when
+D divides ``num_seeds`` (no communication at all: each device trains its own seeds), else the
+n input sequences when D divides ``num_inputs`` (the rollouts split over devices; the
+updates' sums over the batch become cross-device reductions, placed by XLA), else it keeps
+the run on one device and says why. Multi-host runs start with ``jax.distributed`` when its
+environment (``JAX_COORDINATOR_ADDRESS``) is set; the mesh then spans every host's devices.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from idb_jax.config import TrainConfig
+
+AXIS = "batch"
+
+
+def maybe_initialize_distributed() -> bool:
+    """Join a multi-host run when its coordinator is configured; True if it did."""
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") and not jax.distributed.is_initialized():
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Where a run's arrays live: ``axis`` is "seeds", "inputs" or None (one device)."""
+
+    mesh: Mesh | None
+    axis: str | None
+
+    @property
+    def num_devices(self) -> int:
+        return 1 if self.mesh is None else self.mesh.size
+
+    def place_state(self, state: Any) -> Any:
+        """Put a (seed-stacked) train state on the mesh."""
+        if self.mesh is None:
+            return state
+        spec = P(AXIS) if self.axis == "seeds" else P()
+        return jax.device_put(state, NamedSharding(self.mesh, spec))
+
+    def replicate(self, tree: Any) -> Any:
+        if self.mesh is None:
+            return tree
+        return jax.device_put(tree, NamedSharding(self.mesh, P()))
+
+    def constrain_inputs(self, inputs: Any) -> Any:
+        """Inside the compiled step: split the n input sequences (and so their rollouts) over
+        the devices when the plan shards the input axis."""
+        if self.axis != "inputs":
+            return inputs
+        return jax.lax.with_sharding_constraint(inputs, NamedSharding(self.mesh, P(AXIS)))
+
+
+def plan(cfg: TrainConfig, devices: list | None = None) -> Plan:
+    devices = jax.devices() if devices is None else list(devices)
+    count = len(devices)
+    if count == 1:
+        return Plan(None, None)
+    mesh = Mesh(np.asarray(devices), (AXIS,))
+    if cfg.num_seeds % count == 0:
+        return Plan(mesh, "seeds")
+    if cfg.num_inputs % count == 0:
+        return Plan(mesh, "inputs")
+    warnings.warn(
+        f"{count} devices, but neither num_seeds={cfg.num_seeds} nor num_inputs="
+        f"{cfg.num_inputs} is a multiple of {count}; the run stays on one device "
+        f"(choose num_seeds or num_inputs divisible by {count} to use them all)",
+        stacklevel=2,
+    )
+    return Plan(None, None)

@@ -1,0 +1,158 @@
+"""Run folders, config files, checkpoints and resume, the divergence guard, the CLI, and
+sharding over devices."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train as cli
+from idb_jax import TrainConfig, Trainer, train
+from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax.runs import load_run, read_jsonl
+from idb_jax.trainer import TrainingDiverged
+from tests.conftest import tiny_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_config_round_trips_through_a_json_file(tmp_path):
+    cfg = tiny_config(baseline="meta", hidden_sizes=(7, 5), reward_scale=3.0, seed=4)
+    back = TrainConfig.load(cfg.save(tmp_path / "c.json"))
+    assert back == cfg
+    assert back.differences(cfg.replace(seed=5)) == {"seed": (4, 5)}
+
+
+def test_a_config_file_with_an_unknown_field_is_an_error(tmp_path):
+    (tmp_path / "c.json").write_text(json.dumps({"env": "abr", "learning_rte": 0.1}))
+    with pytest.raises(ValueError, match="learning_rte.*the fields are"):
+        TrainConfig.load(tmp_path / "c.json")
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """One tiny run written to a folder (6 iterations, evaluations every 2)."""
+    path = tmp_path_factory.mktemp("run") / "r"
+    cfg = tiny_config(num_iterations=6, eval_every=2)
+    return path, cfg, train(cfg, run_dir=path)
+
+
+def test_a_run_folder_holds_config_logs_checkpoints_and_a_plot(finished_run):
+    path, cfg, result = finished_run
+    assert TrainConfig.load(path / "config.json") == cfg
+    rows = read_jsonl(path / "metrics.jsonl")
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose([r["train_return"] for r in rows], result.metrics["train_return"])
+    assert (path / "metrics.csv").read_text().splitlines()[0].startswith("iteration,env_steps")
+    assert len((path / "metrics.csv").read_text().splitlines()) == 7
+    run = load_run(path)
+    assert run["evaluations"]["iteration"].tolist() == [0, 2, 4, 6]
+    np.testing.assert_allclose(
+        run["evaluations"]["test_return"][0], result.evaluations["test_return"].mean(-1)
+    )
+    assert set(run["heuristics"]) == set(result.heuristics)
+    assert (path / "plots" / "learning_curve.png").stat().st_size > 10_000
+    assert sorted(int(p.name) for p in (path / "checkpoints").iterdir()) == [4, 6]
+
+
+def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
+    finished_run, tmp_path
+):
+    path, cfg, result = finished_run
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(path), str(copy)], check=True)
+    subprocess.run(["rm", "-rf", str(copy / "checkpoints" / "6")], check=True)
+    resumed = train(cfg, run_dir=copy, resume=True)
+    for k, v in result.metrics.items():
+        np.testing.assert_array_equal(resumed.metrics[k], v, err_msg=k)
+    np.testing.assert_array_equal(
+        resumed.evaluations["test_return"], result.evaluations["test_return"]
+    )
+    assert (copy / "metrics.jsonl").read_text() == (path / "metrics.jsonl").read_text()
+    assert (copy / "evaluations.jsonl").read_text() == (path / "evaluations.jsonl").read_text()
+
+
+def test_resuming_with_another_config_is_refused(finished_run):
+    path, cfg, _ = finished_run
+    with pytest.raises(CheckpointMismatch, match="does not match this config"):
+        train(cfg.replace(hidden_sizes=(32, 8)), run_dir=path, resume=True)
+
+
+def test_a_nan_stops_training_naming_iteration_and_quantity_keeping_the_last_good_checkpoint(
+    tmp_path,
+):
+    class Poisoned(Trainer):
+        def iteration(self, state):
+            new, metrics = super().iteration(state)
+            poison = lambda x: jnp.where(state.iteration == 4, jnp.nan, x)
+            return new.replace(policy_params=jax.tree.map(poison, new.policy_params)), metrics
+
+    cfg = tiny_config(num_iterations=8, eval_every=2)
+    with pytest.raises(TrainingDiverged, match=r"iteration 5 .*policy_params.*iteration 4"):
+        train(cfg, trainer=Poisoned(cfg), run_dir=tmp_path / "r")
+    assert max(int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir()) == 4
+    rows = read_jsonl(tmp_path / "r" / "metrics.jsonl")
+    assert rows[-1]["iteration"] == 4 and all(np.isfinite(r["train_return"]) for r in rows)
+
+
+def test_cli_saves_a_config_and_runs_from_it_with_overrides(tmp_path, capsys):
+    file = tmp_path / "c.json"
+    args = ["--env", "load_balance_2", "--env-kwargs", '{"num_jobs": 24}', "--baseline", "group"]
+    assert cli.main([*args, "--num-iterations", "2", "--save-config", str(file)]) == 0
+    cfg, run = cli.parse(["--config", str(file), "--seed", "3"])
+    assert (cfg.env, cfg.baseline, cfg.seed, cfg.env_kwargs) == (
+        "load_balance_2",
+        "group",
+        3,
+        {"num_jobs": 24},
+    )
+    assert run.config == file
+
+
+def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
+    path, _, _ = finished_run
+    assert cli.main(["--resume", str(path), "--learning-rate", "0.5"]) == 2
+    assert "only --num-iterations may change" in capsys.readouterr().err
+
+
+def test_cli_bad_values_fail_before_any_work(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit:  # tyro reports the config's ValueError, exits 2
+        cli.main(["--baseline", "meta", "--rollouts-per-input", "3"])
+    assert exit.value.code == 2
+    assert "rollouts_per_input must be even" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # tyro reports a malformed flag and exits
+        cli.main(["--env-kwargs", "num_jobs=3"])
+    assert "JSON object" in capsys.readouterr().err
+
+
+SHARDING_CHECK = """
+import jax, numpy as np
+from idb_jax import train
+from tests.conftest import tiny_config
+assert len(jax.devices()) == 4
+for changes in (dict(num_seeds=4), dict(num_inputs=4, baseline="meta")):
+    cfg = tiny_config(num_iterations=2, **changes)
+    everywhere, one = train(cfg), train(cfg, devices=jax.devices()[:1])
+    for k, v in one.metrics.items():
+        np.testing.assert_allclose(everywhere.metrics[k], v, rtol=1e-5, atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(
+        everywhere.evaluations["test_return"], one.evaluations["test_return"], rtol=1e-5
+    )
+print("ok")
+"""
+
+
+def test_seeds_or_inputs_sharded_over_four_devices_match_one_device():
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT)
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDING_CHECK], env=env, cwd=ROOT, capture_output=True, text=True
+    )
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
