@@ -1,0 +1,184 @@
+"""Plots from run folders: ``python -m idb_jax.plot RUN [RUN ...] [--out DIR]``.
+
+- every run: its learning curve (test reward against environment steps, mean over seeds with
+  one standard deviation shaded, the heuristics as lines) in ``RUN/plots/``;
+- several runs of one environment: one figure comparing them (e.g. one run per baseline);
+- ``load_balance_2`` runs: the policy heatmap of figure 2c, from the last checkpoint;
+- ``abr`` runs: a timeline of bitrate, buffer and bandwidth on the first test trace;
+- ``--pg-variance FILE``: bars of ``benchmarks/pg_variance.py --json`` output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from idb_jax import plots
+from idb_jax.runs import load_run
+
+
+def _label(run: dict[str, Any], all_runs: list[dict[str, Any]]) -> str:
+    cfg = run["config"]
+    algos = {r["config"].algo for r in all_runs}
+    return cfg.baseline if len(algos) == 1 else f"{cfg.algo} {cfg.baseline}"
+
+
+def plot_run(path: str | Path) -> Path:
+    """The learning curve of one run folder, written to ``RUN/plots/learning_curve.png``."""
+    run = load_run(path)
+    cfg, ev = run["config"], run["evaluations"]
+    seeds = f"{cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}"
+    return plots.learning_curves(
+        {cfg.baseline: (ev["env_steps"], ev["test_return"])},
+        run["heuristics"],
+        Path(path) / "plots" / "learning_curve.png",
+        title=f"{cfg.env}: {cfg.algo} + {cfg.baseline} ({seeds})",
+    )
+
+
+def compare_runs(paths: list[Path], out: Path) -> list[Path]:
+    """One learning-curve figure per environment over the given runs."""
+    runs = [dict(load_run(p), path=p) for p in paths]
+    by_env = defaultdict(list)
+    for run in runs:
+        by_env[run["config"].env].append(run)
+    written = []
+    for env, group in by_env.items():
+        curves = {}
+        for run in group:
+            label = _label(run, group)
+            if label in curves:
+                label = f"{label} ({run['path'].name})"
+            curves[label] = (run["evaluations"]["env_steps"], run["evaluations"]["test_return"])
+        written.append(
+            plots.learning_curves(
+                curves, group[0]["heuristics"], out / f"{env}_learning_curves.png", title=env
+            )
+        )
+    return written
+
+
+def restore_policy(path: Path) -> tuple[Any, Any]:
+    """The trainer of a run folder and seed 0's ``(policy_params, obs_stats)`` at its last
+    checkpoint."""
+    import jax
+
+    from idb_jax.checkpoint import Checkpointer
+    from idb_jax.trainer import Trainer, seed_keys
+
+    cfg = load_run(path)["config"]
+    trainer = Trainer(cfg)
+    template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(cfg))
+    checkpoints = Checkpointer(path / "checkpoints")
+    try:
+        state, _ = checkpoints.restore(template)
+    finally:
+        checkpoints.close()
+    params = (state.policy_params, state.obs_stats)
+    return trainer, jax.tree.map(lambda x: x[0], params)
+
+
+def heatmap(path: Path) -> Path:
+    trainer, params = restore_policy(path)
+    grid, extent = plots.policy_grid(trainer, params)
+    cfg = trainer.cfg
+    return plots.policy_heatmaps(
+        {cfg.baseline: grid},
+        extent,
+        path / "plots" / "policy_heatmap.png",
+        title=f"{cfg.env}: P(server 1) at the mean job size, seed {cfg.seed}",
+    )
+
+
+def abr_session(path: Path, test_index: int = 0) -> Path:
+    """Roll the run's policy (seed 0, its evaluation mode) over one test trace."""
+    import jax
+
+    trainer, (policy_params, obs_stats) = restore_policy(path)
+    env, params = trainer.env, trainer.env_params
+    z = jax.tree.map(lambda x: x[test_index], trainer.test_inputs())
+    act = trainer.policy(policy_params, obs_stats, trainer.cfg.eval_mode)
+
+    @jax.jit
+    def session(key):
+        obs, state = env.reset(key, params, z)
+
+        def step(carry, key):
+            obs, state = carry
+            k_act, k_env = jax.random.split(key)
+            action, _ = act(k_act, obs, state)
+            obs, state, _, _, info = env.step(k_env, state, action, params)
+            return (obs, state), info
+
+        keys = jax.random.split(key, env.episode_length(params))
+        return jax.lax.scan(step, (obs, state), keys)[1]
+
+    info = jax.device_get(session(jax.random.key(0)))
+    live = np.asarray(info["wall_time_s"]) > 0
+    info = {k: np.asarray(v)[live] for k, v in info.items()}
+    # The bandwidth the session saw: the trace from its start offset, unrolled over the session.
+    period = float(z.time_s[int(z.length)])
+    times = np.asarray(z.time_s[: int(z.length)])
+    bw = np.asarray(z.bandwidth_mbps[: int(z.length)])
+    end = float(info["wall_time_s"].max()) if info["wall_time_s"].size else period
+    laps = int(np.ceil((end + float(z.start_s)) / period)) + 1
+    t = np.concatenate([times + lap * period for lap in range(laps)]) - float(z.start_s)
+    b = np.tile(bw, laps)
+    keep = (t >= -1e-6) & (t <= end)
+    return plots.abr_timeline(info, (t[keep], b[keep]), path / "plots" / "abr_timeline.png")
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    parser = argparse.ArgumentParser(
+        prog="python -m idb_jax.plot",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("runs", nargs="*", type=Path, help="run folders (see idb_jax.runs)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where comparison figures go (default: the first run's plots/)",
+    )
+    parser.add_argument(
+        "--pg-variance",
+        type=Path,
+        default=None,
+        help="a JSON file of benchmarks/pg_variance.py --json output",
+    )
+    args = parser.parse_args(argv)
+    if not args.runs and args.pg_variance is None:
+        parser.error("give at least one run folder or --pg-variance FILE")
+    for run in args.runs:
+        if not (run / "config.json").is_file():
+            parser.error(f"{run} is not a run folder (no config.json)")
+    written = []
+    for run in args.runs:
+        written.append(plot_run(run))
+        env = load_run(run)["config"].env
+        if (run / "checkpoints").is_dir():
+            if env == "load_balance_2":
+                written.append(heatmap(run))
+            elif env == "abr":
+                written.append(abr_session(run))
+    out = args.out or (args.runs[0] / "plots" if args.runs else Path("."))
+    out.mkdir(parents=True, exist_ok=True)
+    if len(args.runs) > 1:
+        written += compare_runs(args.runs, out)
+    if args.pg_variance is not None:
+        lines = args.pg_variance.read_text().strip().splitlines()
+        written.append(plots.pg_variance_bars(json.loads(lines[-1]), out / "pg_variance.png"))
+    for path in written:
+        print(path)
+    return written
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
