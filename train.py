@@ -46,6 +46,10 @@ class RunOptions:
     """Also log to RUN/tensorboard (needs pip install -e '.[tensorboard]')."""
     progress: Literal["auto", "bar", "lines", "none"] = "auto"
     """auto: a progress bar on a terminal, one line per evaluation otherwise."""
+    sweep: tuple[str, ...] = ()
+    """FIELD=V1,V2,... (repeatable): train every combination of these values x --num-seeds
+    seeds in one program, e.g. --sweep entropy_start=1,0.1 learning_rate=1e-3,3e-4. Fields:
+    learning rates, entropy_start/end, ppo_clip, trpo_max_kl, trpo_cg_damping."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,33 @@ def report(cfg: TrainConfig, result) -> str:
             f"  policy mean over seeds {per_seed.mean():.1f}, std over seeds {per_seed.std():.1f}"
         ]
     return "\n".join(lines)
+
+
+def sweep_report(cfg: TrainConfig, result) -> str:
+    final = np.asarray(result.evaluations["test_return"])[:, -1, :].mean(-1)
+    per_setting = final.reshape(len(result.sweep.settings), cfg.num_seeds)
+    lines = [f"final test reward on {cfg.num_test_inputs} unseen inputs, mean (std) over seeds:"]
+    for setting, scores in zip(result.sweep.settings, per_setting, strict=True):
+        name = ", ".join(f"{k}={v:g}" for k, v in setting.items())
+        lines.append(f"  {name:40s} {scores.mean():14.1f} ({scores.std():.1f})")
+    lines += [f"  {n:40s} {r.mean():14.1f}" for n, r in result.heuristics.items()]
+    return "\n".join(lines)
+
+
+def parse_sweep(items: tuple[str, ...]) -> dict[str, list[float]]:
+    sweep = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            sweep[name.strip().replace("-", "_")] = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise ValueError(
+                f"--sweep takes FIELD=V1,V2,... with numbers, e.g. entropy_start=1,0.1; "
+                f"got {item!r}"
+            ) from None
+    return sweep
 
 
 def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
@@ -97,8 +128,11 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
                 f"--resume continues {run.resume} with its own config; only --num-iterations "
                 f"may change, but these differ: {listed}"
             )
-        if run.config is not None or run.run_dir is not None:
-            raise ValueError("--resume takes the run's folder and config; drop --config/--run-dir")
+        if run.config is not None or run.run_dir is not None or run.sweep:
+            raise ValueError(
+                "--resume takes the run's folder, config and sweep; drop --config, --run-dir "
+                "and --sweep"
+            )
     if run.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {run.checkpoint_every}")
     return cfg, run
@@ -108,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
     from idb_jax.progress import Progress
-    from idb_jax.runs import check_writable, default_run_dir
+    from idb_jax.runs import check_writable, default_run_dir, read_sweep, sweep_from_settings
     from idb_jax.sharding import maybe_initialize_distributed
-    from idb_jax.trainer import TrainingDiverged
+    from idb_jax.trainer import TrainingDiverged, make_sweep
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -118,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         if run.save_config is not None:
             print(f"config written to {cfg.save(run.save_config)}")
             return 0
+        if run.resume is not None:
+            sweep = sweep_from_settings(read_sweep(run.resume))
+        else:
+            sweep = parse_sweep(run.sweep)
+        make_sweep(cfg, sweep)  # checks the fields and values before any work
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
         check_writable(run_dir)
     except (ValueError, FileNotFoundError, PermissionError) as e:
@@ -135,8 +174,9 @@ def main(argv: list[str] | None = None) -> int:
             resume=run.resume is not None,
             checkpoint_every=run.checkpoint_every,
             tensorboard=run.tensorboard,
+            sweep=sweep,
         )
-    except (CheckpointMismatch, FileNotFoundError, TrainingDiverged) as e:
+    except (CheckpointMismatch, FileNotFoundError, ValueError, TrainingDiverged) as e:
         progress.close()
         print(f"train.py: error: {e}", file=sys.stderr)
         return 1
@@ -145,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\ninterrupted; continue with: python train.py --resume {run_dir}", file=sys.stderr)
         return 130
     progress.close()
-    print(report(cfg, result))
+    print(report(cfg, result) if not sweep else sweep_report(cfg, result))
     print(f"run folder: {run_dir} (plots: python -m idb_jax.plot {run_dir})")
     return 0
 

@@ -34,8 +34,15 @@ def plot_run(path: str | Path) -> Path:
     run = load_run(path)
     cfg, ev = run["config"], run["evaluations"]
     seeds = f"{cfg.num_seeds} seed{'s' if cfg.num_seeds > 1 else ''}"
+    curves = {cfg.baseline: (ev["env_steps"], ev["test_return"])}
+    if run["sweep"]:
+        per_setting = ev["test_return"].reshape(len(run["sweep"]), cfg.num_seeds, -1)
+        curves = {
+            ", ".join(f"{k}={v:g}" for k, v in setting.items()): (ev["env_steps"], y)
+            for setting, y in zip(run["sweep"], per_setting, strict=True)
+        }
     return plots.learning_curves(
-        {cfg.baseline: (ev["env_steps"], ev["test_return"])},
+        curves,
         run["heuristics"],
         Path(path) / "plots" / "learning_curve.png",
         title=f"{cfg.env}: {cfg.algo} + {cfg.baseline} ({seeds})",

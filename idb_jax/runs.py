@@ -8,6 +8,8 @@
         metrics.csv         the same table as CSV
         evaluations.jsonl   one line per evaluation: test return per seed, mean, std
         heuristics.json     each heuristic's test return on the same test inputs
+        sweep.json          a sweep's settings (metrics rows then carry a "setting" index;
+                            evaluations list members setting-major, num_seeds per setting)
         checkpoints/        orbax checkpoints (train state + history), see checkpoint.py
         plots/              learning_curve.png (python -m idb_jax.plot RUN for more)
         tensorboard/        when asked for
@@ -30,12 +32,13 @@ import numpy as np
 
 from idb_jax.config import TrainConfig, write_atomic
 
-CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS = (
+CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "config.json",
     "metrics.jsonl",
     "metrics.csv",
     "evaluations.jsonl",
     "heuristics.json",
+    "sweep.json",
 )
 
 
@@ -66,9 +69,16 @@ def check_writable(path: Path) -> None:
 class RunWriter:
     """Writes a run folder as training goes; ``tensorboard`` adds a TensorBoard log."""
 
-    def __init__(self, path: str | Path, cfg: TrainConfig, tensorboard: bool = False):
+    def __init__(
+        self,
+        path: str | Path,
+        cfg: TrainConfig,
+        tensorboard: bool = False,
+        sweep: list[dict[str, float]] | None = None,
+    ):
         self.path = Path(path)
         self.cfg = cfg
+        self.sweep = sweep if sweep and sweep != [{}] else None
         check_writable(self.path)
         (self.path / "plots").mkdir(exist_ok=True)
         self.tb = None
@@ -86,9 +96,16 @@ class RunWriter:
         """A new run writes its config and heuristics; a resumed one cuts its logs back."""
         if resume_iteration is None:
             self.cfg.save(self.path / CONFIG)
-            for name in (METRICS, METRICS_CSV, EVALUATIONS):
+            for name in (METRICS, METRICS_CSV, EVALUATIONS, SWEEP):
                 (self.path / name).unlink(missing_ok=True)
+            if self.sweep is not None:
+                write_atomic(self.path / SWEEP, json.dumps(self.sweep, indent=2) + "\n")
         else:
+            if read_sweep(self.path) != self.sweep:
+                raise ValueError(
+                    f"{self.path} was run with sweep {read_sweep(self.path)}; resume it with "
+                    f"the same sweep, not {self.sweep}"
+                )
             self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
             self._truncate(resume_iteration)
         scores = {
@@ -119,9 +136,10 @@ class RunWriter:
             f.write(json.dumps(evaluation) + "\n")
         if self.tb is not None:
             for r in rows:
+                tag = f"/setting{r['setting']}" if "setting" in r else ""
                 for k, v in r.items():
-                    if k not in ("iteration", "env_steps"):
-                        self.tb.add_scalar(f"train/{k}", v, r["env_steps"])
+                    if k not in ("iteration", "env_steps", "setting"):
+                        self.tb.add_scalar(f"train/{k}{tag}", v, r["env_steps"])
             self.tb.add_scalar(
                 "test/return", evaluation["test_return_mean"], evaluation["env_steps"]
             )
@@ -153,10 +171,26 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def read_sweep(path: Path) -> list[dict[str, float]] | None:
+    file = Path(path) / SWEEP
+    return json.loads(file.read_text()) if file.exists() else None
+
+
+def sweep_from_settings(settings: list[dict[str, float]] | None) -> dict[str, list[float]]:
+    """The ``{field: values}`` whose combinations (in ``itertools.product`` order) are
+    ``settings``."""
+    out: dict[str, list[float]] = {}
+    for setting in settings or []:
+        for k, v in setting.items():
+            if v not in out.setdefault(k, []):
+                out[k].append(v)
+    return out
+
+
 def load_run(path: str | Path) -> dict[str, Any]:
-    """A run folder's logs as arrays: ``config``, ``metrics`` (column -> [iterations]),
-    ``evaluations`` (``iteration``, ``env_steps`` [E], ``test_return`` [S, E]), ``heuristics``
-    (name -> mean test return)."""
+    """A run folder's logs as arrays: ``config``, ``metrics`` (column -> [rows]),
+    ``evaluations`` (``iteration``, ``env_steps`` [E], ``test_return`` [members, E]),
+    ``heuristics`` (name -> mean test return) and ``sweep`` (settings, or None)."""
     path = Path(path)
     if not (path / CONFIG).is_file():
         raise FileNotFoundError(f"{path} is not a run folder (it has no {CONFIG})")
@@ -175,4 +209,10 @@ def load_run(path: str | Path) -> dict[str, Any]:
         if heuristics_file.exists()
         else {}
     )
-    return {"config": cfg, "metrics": metrics, "evaluations": evaluations, "heuristics": heuristics}
+    return {
+        "config": cfg,
+        "metrics": metrics,
+        "evaluations": evaluations,
+        "heuristics": heuristics,
+        "sweep": read_sweep(path),
+    }

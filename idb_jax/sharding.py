@@ -65,18 +65,21 @@ class Plan:
         return jax.lax.with_sharding_constraint(inputs, NamedSharding(self.mesh, P(AXIS)))
 
 
-def plan(cfg: TrainConfig, devices: list | None = None) -> Plan:
+def plan(cfg: TrainConfig, devices: list | None = None, members: int | None = None) -> Plan:
+    """``members``: the size of the leading (seed) axis, ``num_seeds`` times the number of
+    settings of a sweep (default: ``num_seeds``)."""
     devices = jax.devices() if devices is None else list(devices)
     count = len(devices)
+    members = cfg.num_seeds if members is None else members
     if count == 1:
         return Plan(None, None)
     mesh = Mesh(np.asarray(devices), (AXIS,))
-    if cfg.num_seeds % count == 0:
+    if members % count == 0:
         return Plan(mesh, "seeds")
     if cfg.num_inputs % count == 0:
         return Plan(mesh, "inputs")
     warnings.warn(
-        f"{count} devices, but neither num_seeds={cfg.num_seeds} nor num_inputs="
+        f"{count} devices, but neither the {members} seeds (x sweep settings) nor num_inputs="
         f"{cfg.num_inputs} is a multiple of {count}; the run stays on one device "
         f"(choose num_seeds or num_inputs divisible by {count} to use them all)",
         stacklevel=2,

@@ -12,6 +12,8 @@ a leading seed axis of the train state.
 
 from __future__ import annotations
 
+import copy
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -79,6 +81,15 @@ class Trainer:
         self.steps_per_iteration = cfg.rollouts_per_iteration * self.spec.episode_length
         self.traces = 0  # how many times the training chunk was traced (compiled)
         self.placement = Plan(None, None)  # set by train() to spread the rollouts over devices
+
+    def with_swept(self, values: dict[str, jax.Array]) -> Trainer:
+        """This trainer with the swept fields (``SWEEPABLE``) set to traced ``values``: the
+        algorithm and the baseline are rebuilt, the env and networks are shared."""
+        swept = copy.copy(self)
+        swept.cfg = _with_values(self.cfg, values)
+        swept.algo = make_algorithm(swept.cfg, self.policy_net, self.dist)
+        swept.baseline = make_baseline(swept.cfg)
+        return swept
 
     # --- state ----------------------------------------------------------------------------
     def init(self, key: jax.Array) -> TrainState:
@@ -268,10 +279,76 @@ class TrainResult(NamedTuple):
     heuristics: dict[str, np.ndarray]  # heuristic name -> test returns [num_test_inputs]
     state: TrainState
     run_dir: Path | None = None  # the run folder, when the run wrote one
+    sweep: Any = None  # the Sweep whose members are the leading axis, when sweeping
 
 
 def seed_keys(cfg: TrainConfig) -> jax.Array:
     return jnp.stack([train_key(cfg.seed + i) for i in range(cfg.num_seeds)])
+
+
+# Fields a sweep may vary inside one program: every use of them is arithmetic on the traced
+# value (optimizer step sizes, schedule ends, clip ranges), so no shape or Python branch
+# depends on them.
+SWEEPABLE = (
+    "learning_rate",
+    "value_learning_rate",
+    "meta_learning_rate",
+    "inner_learning_rate",
+    "entropy_start",
+    "entropy_end",
+    "ppo_clip",
+    "trpo_max_kl",
+    "trpo_cg_damping",
+)
+
+
+class Sweep(NamedTuple):
+    """The members of one program: every combination of the swept values, ``num_seeds``
+    seeds each. Member ``m`` runs ``settings[m // num_seeds]`` with seed
+    ``cfg.seed + m % num_seeds``."""
+
+    settings: list[dict[str, float]]
+    values: dict[str, np.ndarray]  # field -> [members], float32
+    keys: jax.Array  # [members] training keys
+
+    @property
+    def size(self) -> int:
+        return int(self.keys.shape[0])
+
+
+def make_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None = None) -> Sweep:
+    """Validate a sweep ``{field: [values]}`` (each value through ``TrainConfig``'s own
+    checks) and lay out its members."""
+    import itertools
+
+    sweep = dict(sweep or {})
+    for name, values in sweep.items():
+        if name not in SWEEPABLE:
+            raise ValueError(
+                f"cannot sweep {name!r} inside one program; sweepable fields: "
+                f"{', '.join(SWEEPABLE)} (run other fields as separate runs)"
+            )
+        if len(values) < 1:
+            raise ValueError(f"sweep over {name} needs at least one value")
+        for v in values:
+            cfg.replace(**{name: float(v)})  # raises naming the field and what it allows
+    names = list(sweep)
+    settings = [
+        dict(zip(names, map(float, combo), strict=True))
+        for combo in itertools.product(*(sweep[n] for n in names))
+    ]
+    seeds = cfg.num_seeds
+    values = {n: np.repeat([st[n] for st in settings], seeds).astype(np.float32) for n in names}
+    keys = jnp.concatenate([seed_keys(cfg)] * len(settings))
+    return Sweep(settings, values, keys)
+
+
+def _with_values(cfg: TrainConfig, values: dict[str, jax.Array]) -> TrainConfig:
+    """``cfg`` with swept fields holding traced values (validated in ``make_sweep``)."""
+    out = copy.copy(cfg)
+    for name, value in values.items():
+        object.__setattr__(out, name, value)
+    return out
 
 
 def evaluate_heuristics(trainer: Trainer, test_inputs: Any) -> dict[str, np.ndarray]:
@@ -330,17 +407,28 @@ def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) ->
 
 
 def _chunk_rows(
-    metrics: dict[str, np.ndarray], first: int, env_steps: float, num_iterations: int
+    metrics: dict[str, np.ndarray],
+    first: int,
+    env_steps: float,
+    num_iterations: int,
+    settings: int,
 ) -> tuple[list[dict], float]:
     """Per-iteration log rows (means over seeds) of a chunk that starts after ``first``
-    iterations and ``env_steps`` steps per seed."""
+    iterations and ``env_steps`` steps per seed; a sweep gets one row per iteration and
+    setting (a ``setting`` column indexes the run folder's sweep.json)."""
     rows = []
     length = min(next(iter(metrics.values())).shape[1], num_iterations - first)
+    grouped = {k: v.reshape(settings, -1, v.shape[1]) for k, v in metrics.items()}
     for i in range(length):
         env_steps += float(np.mean(metrics["env_steps"][:, i]))
-        row = {"iteration": first + i + 1, "env_steps": env_steps}
-        row.update({k: float(np.mean(v[:, i])) for k, v in metrics.items() if k != "env_steps"})
-        rows.append(row)
+        for g in range(settings):
+            row = {"iteration": first + i + 1, "env_steps": env_steps}
+            if settings > 1:
+                row["setting"] = g
+            row.update(
+                {k: float(np.mean(v[g, :, i])) for k, v in grouped.items() if k != "env_steps"}
+            )
+            rows.append(row)
     return rows, env_steps
 
 
@@ -353,8 +441,13 @@ def train(
     checkpoint_every: int = 1,
     tensorboard: bool = False,
     devices: list | None = None,
+    sweep: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds in one program.
+
+    ``sweep={"entropy_start": [1.0, 0.1], ...}`` trains every combination of the values (of
+    fields in ``SWEEPABLE``) times ``num_seeds`` seeds, all in the same program; the results'
+    leading axis is then the members of ``result.sweep`` (see ``Sweep``).
 
     ``progress_fn(iteration, info)`` is called after every chunk of ``eval_every`` iterations
     with that chunk's metrics (means over the chunk and the seeds), ``test_return`` (the
@@ -377,8 +470,13 @@ def train(
         raise ValueError("resume=True needs run_dir, the folder of the run to continue")
     start_time = time.perf_counter()
     trainer = trainer or Trainer(cfg)
-    placement = sharding.plan(cfg, devices)
+    members = make_sweep(cfg, sweep)
+    placement = sharding.plan(cfg, devices, members.size)
     trainer.placement = placement
+
+    def member(values: dict[str, jax.Array]) -> Trainer:
+        return trainer.with_swept(values) if values else trainer
+
     writer = checkpoints = None
     if run_dir is not None:
         run_dir = Path(run_dir)
@@ -386,28 +484,32 @@ def train(
             raise FileNotFoundError(
                 f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
             )
-        writer = RunWriter(run_dir, cfg, tensorboard=tensorboard)
+        writer = RunWriter(run_dir, cfg, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
     test_inputs = placement.replicate(trainer.test_inputs())
-    init = jax.vmap(trainer.init)
+    values = {k: jnp.asarray(v) for k, v in members.values.items()}
+    init = jax.vmap(lambda v, key: member(v).init(key))
     if resume:
-        template = jax.eval_shape(init, seed_keys(cfg))
+        template = jax.eval_shape(init, values, members.keys)
         state, arrays = checkpoints.restore(template)
         state, history = placement.place_state(state), History(arrays)
     else:
-        state = placement.place_state(jax.jit(init)(seed_keys(cfg)))
+        state = placement.place_state(jax.jit(init)(values, members.keys))
         history = History()
     heuristics = evaluate_heuristics(trainer, test_inputs)
     if writer is not None:
         writer.start(heuristics, history.iterations if resume else None)
 
-    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)))
+    chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
+    chunk = functools.partial(chunk, values)
     if not resume:
-        first_test = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))(state, test_inputs)
+        first_test = jax.jit(
+            jax.vmap(lambda v, s, z: member(v).evaluate(s, z), in_axes=(0, 0, None))
+        )(values, state, test_inputs)
         history.add_evaluation(0, np.asarray(first_test))
         if writer is not None:
-            writer.log([], _evaluation_row(0, 0.0, history.test_return[-1]))
+            writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
             checkpoints.save(0, state, history.arrays())
     env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
@@ -426,22 +528,27 @@ def train(
                 {k: v[:, : done - first] for k, v in finite.items()},
             )
             if bad is not None:
-                offset, seed, quantity = bad
+                offset, index, quantity = bad
+                seed = cfg.seed + index % cfg.num_seeds
+                setting = members.settings[index // cfg.num_seeds]
+                which = f"seed {seed}" + (f", {setting}" if setting else "")
                 where = ""
                 if checkpoints is not None:
                     if checkpoints.latest() != first:
                         checkpoints.save(first, state, history.arrays())
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
                 raise TrainingDiverged(
-                    f"training diverged at iteration {first + offset + 1} (seed "
-                    f"{cfg.seed + seed}): {quantity} became NaN or infinite{where}. Lower the "
+                    f"training diverged at iteration {first + offset + 1} ({which}): "
+                    f"{quantity} became NaN or infinite{where}. Lower the "
                     f"learning rates, set max_grad_norm, or check the inputs for NaN"
                 )
             history.add_metrics(metrics)
             history.add_evaluation(done, test_returns)
-            rows, env_steps = _chunk_rows(metrics, first, env_steps, total)
+            rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
-                writer.log(rows, _evaluation_row(done, env_steps, test_returns))
+                writer.log(
+                    rows, _evaluation_row(done, env_steps, test_returns, len(members.settings))
+                )
                 if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
                     checkpoints.save(done, new_state, history.arrays())
             state = new_state
@@ -462,7 +569,7 @@ def train(
         "test_return": np.stack(history.test_return, axis=1),
     }
     params = (state.policy_params, state.obs_stats)
-    if cfg.num_seeds == 1:
+    if members.size == 1:
         metrics = {k: v[0] for k, v in metrics.items()}
         evaluations["test_return"] = evaluations["test_return"][0]
         params = jax.tree.map(lambda x: x[0], params)
@@ -470,15 +577,23 @@ def train(
         from idb_jax.plot import plot_run
 
         plot_run(run_dir)
-    return TrainResult(params, metrics, evaluations, heuristics, state, run_dir)
+    return TrainResult(
+        params, metrics, evaluations, heuristics, state, run_dir, members if sweep else None
+    )
 
 
-def _evaluation_row(iteration: int, env_steps: float, test_returns: np.ndarray) -> dict:
+def _evaluation_row(
+    iteration: int, env_steps: float, test_returns: np.ndarray, settings: int = 1
+) -> dict:
+    """Mean test return of each member (seed, or setting x seed of a sweep), and over them."""
     per_seed = np.asarray(test_returns).mean(-1)
-    return {
+    row = {
         "iteration": iteration,
         "env_steps": env_steps,
         "test_return_mean": float(per_seed.mean()),
         "test_return_std": float(per_seed.std()),
         "test_return_per_seed": per_seed.tolist(),
     }
+    if settings > 1:
+        row["test_return_per_setting"] = per_seed.reshape(settings, -1).mean(1).tolist()
+    return row

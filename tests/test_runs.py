@@ -131,6 +131,26 @@ def test_cli_bad_values_fail_before_any_work(tmp_path, capsys):
     assert "JSON object" in capsys.readouterr().err
 
 
+def test_a_sweep_in_one_program_equals_separate_runs_of_each_setting(tmp_path):
+    cfg = tiny_config(num_seeds=2, num_iterations=4)
+    swept = train(cfg, sweep={"learning_rate": [1e-3, 1e-2]}, run_dir=tmp_path / "s")
+    assert [s["learning_rate"] for s in swept.sweep.settings] == [1e-3, 1e-2]
+    assert swept.metrics["train_return"].shape == (4, 4)  # settings x seeds, iterations
+    alone = train(cfg.replace(learning_rate=1e-2))  # the second setting, on its own
+    for k, v in alone.metrics.items():
+        np.testing.assert_allclose(swept.metrics[k][2:], v, rtol=1e-5, err_msg=k)
+    rows = read_jsonl(tmp_path / "s" / "metrics.jsonl")
+    assert [(r["iteration"], r["setting"]) for r in rows[:3]] == [(1, 0), (1, 1), (2, 0)]
+    assert load_run(tmp_path / "s")["sweep"] == swept.sweep.settings
+
+
+def test_sweeping_a_shape_field_is_refused_with_the_sweepable_list():
+    with pytest.raises(ValueError, match="cannot sweep 'num_inputs'.*sweepable fields"):
+        train(tiny_config(), sweep={"num_inputs": [2, 4]})
+    with pytest.raises(ValueError, match="learning_rate must be > 0"):
+        train(tiny_config(), sweep={"learning_rate": [1e-3, -1.0]})
+
+
 SHARDING_CHECK = """
 import jax, numpy as np
 from idb_jax import train
