@@ -461,8 +461,6 @@ def train(
     """
     import envs.heuristics  # noqa: F401  (registers envs.heuristics for evaluate_heuristics)
     from idb_jax import sharding
-    from idb_jax.checkpoint import Checkpointer
-    from idb_jax.runs import RunWriter
 
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
@@ -479,6 +477,9 @@ def train(
 
     writer = checkpoints = None
     if run_dir is not None:
+        from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
+        from idb_jax.runs import RunWriter
+
         run_dir = Path(run_dir)
         if resume and not (run_dir / "checkpoints").is_dir():
             raise FileNotFoundError(
