@@ -139,12 +139,13 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import envs
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
     from idb_jax.progress import Progress
     from idb_jax.runs import check_writable, default_run_dir, read_sweep, sweep_from_settings
     from idb_jax.sharding import maybe_initialize_distributed
-    from idb_jax.trainer import TrainingDiverged, make_sweep
+    from idb_jax.trainer import TrainingDiverged, check_sweep
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -156,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             sweep = sweep_from_settings(read_sweep(run.resume))
         else:
             sweep = parse_sweep(run.sweep)
-        make_sweep(cfg, sweep)  # checks the fields and values before any work
+        check_sweep(cfg, sweep)  # the fields and values, before any work
+        envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
         check_writable(run_dir)
     except (ValueError, FileNotFoundError, PermissionError) as e:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import inspect
 from typing import Any
 
 from envs.base import InputDrivenEnv
@@ -51,6 +52,17 @@ def make(name: str, **overrides: Any) -> InputDrivenEnv:
         raise ValueError(f"unknown env {name!r}; registered envs: {', '.join(registered())}")
     module, cls, defaults = _REGISTRY[name]
     env_cls = getattr(importlib.import_module(module), cls)
+    allowed = [
+        p.name
+        for p in inspect.signature(env_cls.make_params).parameters.values()
+        if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    ]
+    unknown = sorted(set(overrides) - set(allowed))
+    if unknown:
+        raise ValueError(
+            f"{name} has no parameter {', '.join(map(repr, unknown))}; its parameters are: "
+            f"{', '.join(allowed)}"
+        )
     env = env_cls(**{**defaults, **overrides})
     env.name = name
     return env

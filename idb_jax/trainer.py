@@ -316,13 +316,11 @@ class Sweep(NamedTuple):
         return int(self.keys.shape[0])
 
 
-def make_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None = None) -> Sweep:
-    """Validate a sweep ``{field: [values]}`` (each value through ``TrainConfig``'s own
-    checks) and lay out its members."""
-    import itertools
-
-    sweep = dict(sweep or {})
-    for name, values in sweep.items():
+def check_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None) -> dict[str, list[float]]:
+    """Validate a sweep ``{field: [values]}`` on the host, each value through
+    ``TrainConfig``'s own checks; returns it with float values."""
+    out = {}
+    for name, values in dict(sweep or {}).items():
         if name not in SWEEPABLE:
             raise ValueError(
                 f"cannot sweep {name!r} inside one program; sweepable fields: "
@@ -330,12 +328,20 @@ def make_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None = None) -> Sweep:
             )
         if len(values) < 1:
             raise ValueError(f"sweep over {name} needs at least one value")
-        for v in values:
-            cfg.replace(**{name: float(v)})  # raises naming the field and what it allows
+        out[name] = [float(v) for v in values]
+        for v in out[name]:
+            cfg.replace(**{name: v})  # raises naming the field and what it allows
+    return out
+
+
+def make_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None = None) -> Sweep:
+    """Lay out the members of a (checked) sweep: settings in ``itertools.product`` order."""
+    import itertools
+
+    sweep = check_sweep(cfg, sweep)
     names = list(sweep)
     settings = [
-        dict(zip(names, map(float, combo), strict=True))
-        for combo in itertools.product(*(sweep[n] for n in names))
+        dict(zip(names, combo, strict=True)) for combo in itertools.product(*sweep.values())
     ]
     seeds = cfg.num_seeds
     values = {n: np.repeat([st[n] for st in settings], seeds).astype(np.float32) for n in names}
@@ -466,6 +472,11 @@ def train(
         raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
     if resume and run_dir is None:
         raise ValueError("resume=True needs run_dir, the folder of the run to continue")
+    if resume and not (Path(run_dir) / "checkpoints").is_dir():
+        raise FileNotFoundError(
+            f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
+        )
+    check_sweep(cfg, sweep)  # before any JAX work
     start_time = time.perf_counter()
     trainer = trainer or Trainer(cfg)
     members = make_sweep(cfg, sweep)
@@ -481,10 +492,6 @@ def train(
         from idb_jax.runs import RunWriter
 
         run_dir = Path(run_dir)
-        if resume and not (run_dir / "checkpoints").is_dir():
-            raise FileNotFoundError(
-                f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
-            )
         writer = RunWriter(run_dir, cfg, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 

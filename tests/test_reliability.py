@@ -1,0 +1,173 @@
+"""Every row of docs/RELIABILITY.md: a bad input a user can give gets an error that names the
+problem and what is allowed, and it comes before any long work (no XLA compilation has
+started when it is raised)."""
+
+import contextlib
+import json
+import os
+import re
+from pathlib import Path
+
+import pytest
+from jax import monitoring
+
+import envs
+import envs.abr
+import envs.load_balance
+import train as cli
+from idb_jax import TrainConfig, train
+from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax.runs import check_writable
+from tests.conftest import tiny_config
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPILES = []
+monitoring.register_event_duration_secs_listener(
+    lambda event, _secs, **kw: (
+        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+@contextlib.contextmanager
+def no_compilation():
+    before = len(COMPILES)
+    yield
+    assert len(COMPILES) == before, "the error came only after XLA compiled something"
+
+
+def lb_inputs(arrival, size):
+    return envs.load_balance.Inputs.create(arrival, size)
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def abr_with_traces(tmp_path, files: dict[str, str] | None):
+    folder = tmp_path / "traces"
+    if files is not None:
+        for name, text in files.items():
+            write(folder / name, text)
+    return lambda: envs.make("abr", trace_dir=str(folder))
+
+
+# (row id, what the user did, the call, exception type, message pattern). Rows needing a
+# folder are built from tmp_path in the test.
+CASES = [
+    ("unknown-env", lambda p: TrainConfig(env="load_balancer"), ValueError,
+     r"env='load_balancer' is not registered; choose one of: .*load_balance"),
+    ("unknown-algo", lambda p: TrainConfig(algo="sac"), ValueError,
+     r"algo='sac' is unknown; choose one of: a2c, ppo, trpo"),
+    ("unknown-baseline", lambda p: TrainConfig(baseline="maml"), ValueError,
+     r"baseline='maml' is unknown; choose one of: .*meta"),
+    ("meta-odd-k", lambda p: TrainConfig(baseline="meta", rollouts_per_input=3), ValueError,
+     r"rollouts_per_input must be even and >= 2, got 3"),
+    ("meta-k-below-2", lambda p: TrainConfig(baseline="meta", rollouts_per_input=1),
+     ValueError, r"rollouts_per_input must be even and >= 2, got 1"),
+    ("group-k-1", lambda p: TrainConfig(baseline="group", rollouts_per_input=1), ValueError,
+     r"needs rollouts_per_input >= 2"),
+    ("multi-n-0", lambda p: TrainConfig(baseline="multi", num_value_networks=0), ValueError,
+     r"num_value_networks >= 1, got 0"),
+    ("multi-n-below-inputs",
+     lambda p: TrainConfig(baseline="multi", num_value_networks=2, num_inputs=4), ValueError,
+     r"need num_inputs <= num_value_networks"),
+    ("gamma-out-of-range", lambda p: TrainConfig(gamma=1.5), ValueError,
+     r"gamma must be in \[0, 1\], got 1.5"),
+    ("zero-learning-rate", lambda p: TrainConfig(learning_rate=0.0), ValueError,
+     r"learning_rate must be > 0, got 0.0"),
+    ("zero-service-rate", lambda p: envs.make("load_balance_2", service_rates=[1.0, 0.0]),
+     ValueError, r"service_rates must all be finite and > 0"),
+    ("negative-arrival-rate", lambda p: envs.make("load_balance", mean_interarrival=-5.0),
+     ValueError, r"mean_interarrival must be finite and > 0"),
+    ("unknown-env-parameter", lambda p: envs.make("load_balance", num_job=10), ValueError,
+     r"load_balance has no parameter 'num_job'; its parameters are: .*num_jobs"),
+    ("decreasing-arrivals", lambda p: lb_inputs([0.0, 5.0, 3.0], [1.0, 1.0, 1.0]), ValueError,
+     r"arrival_time must be non-decreasing, but arrival_time\[2\] = 3.0 < arrival_time\[1\]"),
+    ("nan-in-inputs", lambda p: lb_inputs([0.0, 1.0, 2.0], [1.0, float("nan"), 1.0]),
+     ValueError, r"job_size\[1\] is nan; values must be finite"),
+    ("nan-in-trace",
+     lambda p: envs.abr.Inputs.from_trace([0.0, 1.0, 2.0], [1.0, float("nan"), 2.0]),
+     ValueError, r"bandwidth_mbps\[1\] is nan; values must be finite"),
+    ("malformed-trace-line",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1.5\n1 2.0\n2 fast\n"})(), ValueError,
+     r"a.txt, line 3: expected 'time_seconds throughput_mbps'.*'2 fast'"),
+    ("empty-trace", lambda p: abr_with_traces(p, {"a.txt": "\n\n"})(), ValueError,
+     r"a.txt: trace: need at least one sample"),
+    ("all-zero-trace", lambda p: abr_with_traces(p, {"a.txt": "0 0\n1 0\n2 0\n"})(), ValueError,
+     r"a.txt: trace: bandwidth_mbps has no positive sample"),
+    ("missing-trace-folder", lambda p: abr_with_traces(p, None)(), ValueError,
+     r"trace_dir '.*traces' does not exist or is not a folder"),
+    ("config-file-typo",
+     lambda p: TrainConfig.load(write(p / "c.json", json.dumps({"entropy_strat": 0.1}))),
+     ValueError, r"unknown TrainConfig field\(s\) entropy_strat; the fields are: .*entropy_start"),
+    ("config-file-not-json", lambda p: TrainConfig.load(write(p / "c.json", "{env: abr")),
+     ValueError, r"c.json is not valid JSON"),
+    ("sweep-shape-field", lambda p: train(tiny_config(), sweep={"hidden_sizes": [8, 16]}),
+     ValueError, r"cannot sweep 'hidden_sizes' inside one program; sweepable fields: "),
+    ("resume-without-checkpoints",
+     lambda p: train(tiny_config(), run_dir=p / "empty", resume=True), FileNotFoundError,
+     r"cannot resume .*empty: it has no checkpoints/ folder"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "pattern"),
+    [pytest.param(c, e, m, id=i) for i, c, e, m in CASES],
+)
+def test_bad_input_gets_a_clear_error_before_any_work(tmp_path, call, error, pattern):
+    with no_compilation(), pytest.raises(error) as raised:
+        call(tmp_path)
+    assert re.search(pattern, str(raised.value)), str(raised.value)
+
+
+def test_every_row_of_the_reliability_table_has_a_test():
+    doc = (ROOT / "docs" / "RELIABILITY.md").read_text()
+    rows = set(re.findall(r"^\| `([a-z0-9-]+)` \|", doc, re.M))
+    tested = {c[0] for c in CASES} | {
+        "checkpoint-of-another-config",  # the tests below
+        "unwritable-run-folder",
+        "resume-changed-config",
+        "env-kwargs-not-json",
+        "nan-during-training",  # tests/test_runs.py::test_a_nan_stops_training_...
+    }
+    assert rows == tested, (rows - tested, tested - rows)
+    assert len(rows) >= 15
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_unwritable_run_folder(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
+        check_writable(locked / "run")
+
+
+def test_unwritable_run_folder_under_a_file(tmp_path):
+    """(Also as root:) a run folder whose parent is a file cannot be created."""
+    write(tmp_path / "file", "x")
+    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
+        check_writable(tmp_path / "file" / "run")
+
+
+def test_checkpoint_of_another_config(tmp_path):
+    cfg = tiny_config(num_iterations=2, eval_every=2)
+    train(cfg, run_dir=tmp_path / "r")
+    with pytest.raises(CheckpointMismatch, match=r"does not match this config: array \d+"):
+        train(cfg.replace(hidden_sizes=(8, 8)), run_dir=tmp_path / "r", resume=True)
+    with pytest.raises(CheckpointMismatch, match=r"holds \d+ arrays but this config"):
+        train(cfg.replace(baseline="multi"), run_dir=tmp_path / "r", resume=True)
+
+
+def test_resume_changed_config_and_env_kwargs_not_json(tmp_path, capsys):
+    write(tmp_path / "r" / "config.json", json.dumps(tiny_config().to_dict()))
+    (tmp_path / "r" / "checkpoints").mkdir()
+    with no_compilation():
+        assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
+    assert "only --num-iterations may change, but these differ: gamma" in capsys.readouterr().err
+    with no_compilation(), pytest.raises(SystemExit):
+        cli.main(["--env-kwargs", "{num_jobs: 3}"])
+    assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
