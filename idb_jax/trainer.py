@@ -522,6 +522,8 @@ def train(
     env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
     pending = chunk(state, test_inputs) if history.iterations < total else None
+    # On several hosts the seed axis spans processes: gather it everywhere to log it.
+    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
     try:
         while pending is not None:
             new_state, metrics, test_returns, finite = pending
@@ -530,7 +532,7 @@ def train(
             # Dispatch the next chunk before the host work on this one (logging, checkpoint),
             # so the device never waits for the host.
             pending = chunk(new_state, test_inputs) if done < total else None
-            metrics, test_returns, finite = jax.device_get((metrics, test_returns, finite))
+            metrics, test_returns, finite = fetch((metrics, test_returns, finite))
             bad = _first_bad(
                 {k: v[:, : done - first] for k, v in metrics.items()},
                 {k: v[:, : done - first] for k, v in finite.items()},
@@ -588,6 +590,12 @@ def train(
     return TrainResult(
         params, metrics, evaluations, heuristics, state, run_dir, members if sweep else None
     )
+
+
+def _process_allgather(tree: Any) -> Any:
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def _evaluation_row(
