@@ -3,11 +3,11 @@
 Both are driven with the same traces and the same actions and must agree chunk by chunk on the
 reward, buffer, rebuffering, download time, throughput, wait and wall time: on real bundled
 traces at random offsets, on hand-made traces with zero-bandwidth samples that wrap around
-within a chunk, and on a slow trace that wraps tens of thousands of times (float32 trace time).
-The heuristics are checked on hand-made states and, along whole episodes, against their Python
-versions (robustMPC against a brute-force enumeration of the plans). Run in float64 (under
-``jax.enable_x64``) the env matches the reference to ~1e-10, which separates semantics from
-float32 rounding (see ``F32``).
+within a chunk, on a slow trace that wraps tens of thousands of times (float32 trace time) and
+far into a long fast one (float32 byte totals). The heuristics are checked on hand-made states
+and, along whole episodes, against their Python versions (robustMPC against a brute-force
+enumeration of the plans). Run in float64 (under ``jax.enable_x64``) the env matches the
+reference to ~1e-10, which separates semantics from float32 rounding (see ``F32``).
 
 Compiles are few: every trace is padded to the same length and every episode has the same
 number of steps, so one jitted rollout (``params`` an argument) serves all the comparisons.
@@ -242,6 +242,27 @@ def test_long_session_float32():
     inputs = Inputs.from_trace([0.0, 1.0, 2.0], [0.05, 0.0, 0.1], start=2.5)
     info = check_against_reference(PARAMS, inputs, random_actions(8))
     assert info["wall_time_s"][-1] > 3e4
+
+
+def test_far_into_a_long_fast_trace_float32():
+    """Downloads that end in slow samples far into a trace of ~6e8 bytes a period.
+
+    The env counts bytes from the period's start, where float32 alone would leave ~64 bytes of
+    rounding, 27 ms at 0.02 Mbps; its two-float running totals keep the remainder as precise
+    as counting from the current sample. 256 pairs of (20 Mbps for 1 s, 0.02 Mbps for 50 s),
+    starting 90% of the way in.
+    """
+    time_s = 51.0 * np.arange(256)[:, None] + np.array([0.0, 1.0])
+    bw = np.tile([20.0, 0.02], 256)
+    inputs = Inputs.from_trace(time_s.ravel(), bw, start=0.9 * 51.0 * 256)
+    link = abr._make_link(inputs, PARAMS)
+    seg_bytes = np.asarray(link.rate, np.float64) * np.diff(np.asarray(link.seg_start, np.float64))
+    cum = np.asarray(link.cum_bytes)
+    total = cum.real.astype(np.float64) + cum.imag
+    np.testing.assert_allclose(total, np.append(0.0, np.cumsum(seg_bytes)), rtol=1e-12)
+    assert np.spacing(np.float32(total[-1])) >= 64
+    info = check_against_reference(PARAMS, inputs, random_actions(14))
+    assert np.sum(info["download_time_s"] > 10.0) > 20  # many chunks end in a slow sample
 
 
 # --- observation and input features -------------------------------------------------------------
