@@ -115,8 +115,9 @@ def summarize(args) -> dict:
     for name, results in out["runs"].items():
         state = results.get("state")
         for record in results.values():
-            if state:  # returns are negative costs: the gain is the relative cost reduction
-                record["gain_over_state"] = 1.0 - record["final_mean"] / state["final_mean"]
+            if state:  # relative to |state|, so a gain is positive for costs and rewards alike
+                gain = (record["final_mean"] - state["final_mean"]) / abs(state["final_mean"])
+                record["gain_over_state"] = gain
         tag = name.replace(", ", "_").replace("=", "")
         learning_curves(
             curves[name],
