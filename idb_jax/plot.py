@@ -50,13 +50,20 @@ def plot_run(path: str | Path) -> Path:
 
 
 def compare_runs(paths: list[Path], out: Path) -> list[Path]:
-    """One learning-curve figure per environment over the given runs."""
+    """One learning-curve figure per group of comparable runs: the same environment, with the
+    same parameters, tested on the same inputs (so the heuristics' lines hold for all)."""
     runs = [dict(load_run(p), path=p) for p in paths]
     by_env = defaultdict(list)
     for run in runs:
-        by_env[run["config"].env].append(run)
+        c = run["config"]
+        test_set = (c.env, json.dumps(c.env_kwargs, sort_keys=True), c.num_test_inputs, c.test_seed)
+        by_env[test_set].append(run)
     written = []
-    for env, group in by_env.items():
+    names = [key[0] for key in by_env]
+    for (env, kwargs, _, _), group in by_env.items():
+        title = env if kwargs == "{}" else f"{env} {kwargs}"
+        if names.count(env) > 1:  # several parameter sets of one env: name the files apart
+            env = f"{env}_{len(written)}"
         curves = {}
         for run in group:
             label = _label(run, group)
@@ -65,7 +72,7 @@ def compare_runs(paths: list[Path], out: Path) -> list[Path]:
             curves[label] = (run["evaluations"]["env_steps"], run["evaluations"]["test_return"])
         written.append(
             plots.learning_curves(
-                curves, group[0]["heuristics"], out / f"{env}_learning_curves.png", title=env
+                curves, group[0]["heuristics"], out / f"{env}_learning_curves.png", title=title
             )
         )
     return written
