@@ -176,3 +176,9 @@ def test_seeds_or_inputs_sharded_over_four_devices_match_one_device():
         [sys.executable, "-c", SHARDING_CHECK], env=env, cwd=ROOT, capture_output=True, text=True
     )
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
+def test_tensorboard_logging_writes_event_files(tmp_path):
+    pytest.importorskip("tensorboardX")
+    train(tiny_config(num_iterations=2, eval_every=2), run_dir=tmp_path / "r", tensorboard=True)
+    assert list((tmp_path / "r" / "tensorboard").glob("events.out.tfevents.*"))
