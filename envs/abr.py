@@ -111,6 +111,7 @@ VIDEO_CHUNK_BYTES = DATA_DIR / "video" / "envivio_dash3_chunk_bytes.csv"
 
 BITRATES_KBPS = (300.0, 750.0, 1200.0, 1850.0, 2850.0, 4300.0)
 NUM_CHUNKS = 490
+MIN_DRAIN_QUANTUM_S = 1e-6  # smaller ticks overflow ceil(excess / tick) in float32
 MAX_TRACE_LEN = 512  # default padded length of a trace; the longest Norway trace has 267 samples
 HISTORY_LEN = 8  # chunks of throughput / download-time history in the observation
 TEST_EVERY = 5  # every fifth trace (in file-name order) is held out for testing
@@ -720,6 +721,11 @@ class ABR(InputDrivenEnv):
         if packet_payload_portion > 1.0:
             raise ValueError(
                 f"packet_payload_portion must be at most 1, got {packet_payload_portion!r}"
+            )
+        if 0.0 < drain_quantum_s < MIN_DRAIN_QUANTUM_S:
+            raise ValueError(
+                f"drain_quantum_s must be 0 (exact waits) or at least {MIN_DRAIN_QUANTUM_S} s, "
+                f"got {drain_quantum_s!r}: a tinier tick overflows the count of ticks in float32"
             )
         if drain_quantum_s > buffer_cap_s:
             raise ValueError(

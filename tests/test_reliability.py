@@ -82,6 +82,8 @@ CASES = [
      ValueError, r"service_rates must all be finite and > 0"),
     ("negative-arrival-rate", lambda p: envs.make("load_balance", mean_interarrival=-5.0),
      ValueError, r"mean_interarrival must be finite and > 0"),
+    ("abr-tiny-drain-tick", lambda p: envs.make("abr", drain_quantum_s=2e-38), ValueError,
+     r"drain_quantum_s must be 0 \(exact waits\) or at least 1e-06 s, got 2e-38"),
     ("unknown-env-parameter", lambda p: envs.make("load_balance", num_job=10), ValueError,
      r"load_balance has no parameter 'num_job'; its parameters are: .*num_jobs"),
     ("decreasing-arrivals", lambda p: lb_inputs([0.0, 5.0, 3.0], [1.0, 1.0, 1.0]), ValueError,
