@@ -1,14 +1,17 @@
 """The baselines: shapes and masks, the leave-one-out mean, what meta and lstm may look at,
-multi's one network per input, meta's adaptation, and Theorem 1 (no baseline biases the
-policy gradient; a baseline that reads the rollout's own return does).
+multi's one network per input, meta's adaptation, and Theorem 1 on every discrete env (no
+baseline biases the policy gradient; a baseline that reads the rollout's own return does).
 
-Compiling dominates the cost, so the batches of ``Trainer.collect`` are drawn once (fixture
-``collected``) and each baseline's step is compiled once (fixture ``steps``) and shared by
-every test whose batch has that shape.
+Compiling dominates the cost, so the batches of ``Trainer.collect`` are drawn once per env
+(fixture ``collected``), each baseline's step on grid_world_1d's shapes is compiled once
+(fixture ``steps``) and shared by every test whose batch has that shape, and the Theorem-1
+test runs every env's batches, padded to one common shape (``PAD``), through one compiled
+scan per baseline (``theorem_scan``).
 """
 
 import functools
 import itertools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,15 +24,28 @@ from idb_jax.baselines.group import leave_one_out_mean
 from idb_jax.baselines.meta import MetaBaseline
 from idb_jax.baselines.state import StateBaseline, ValueState, value_loss
 from idb_jax.returns import discounted_returns
-from tests.conftest import tiny_config
+from tests.conftest import TINY_ENVS, tiny_config
 
 BASELINES = ["state", "group", "multi", "meta", "lstm"]
 LEARNING = ["state", "multi", "meta", "lstm"]
 
-# Theorem 1 test (section 7): batches of n=2 inputs x k=4 rollouts of tiny grid_world_1d
-# (horizon 12); see there for how NUM_SAMPLES was chosen.
-NUM_SAMPLES, NUM_FIT, NUM_RANDOM_DIRECTIONS, MAX_Z = 512, 30, 3, 4.0
+# Batches of n=2 inputs x k=4 rollouts; T: tiny grid_world_1d's horizon, which sections 1-6 use.
 N, K, T = 2, 4, 12
+# Theorem 1 test (section 7), on each discrete env and on one MJX env (slow): how many batches
+# it averages over (see there for how they were chosen), after NUM_FIT batches that only fit
+# the baseline. Each batch is projected on the policy gradient estimated on NUM_PILOT batches of
+# its own and on NUM_RANDOM_DIRECTIONS Gaussian directions; |z| < MAX_Z on each one passes.
+THEOREM_SAMPLES = {
+    "grid_world_1d": 512,
+    "load_balance": 1024,
+    "load_balance_2": 4096,
+    "abr": 512,
+    "walker2d_wind": 256,
+}
+SLOW_THEOREM_ENVS = {"walker2d_wind"}  # about a minute of MJX compiling on a CPU
+MJX_KWARGS = {"episode_length": 24}  # of the MJX env: as long as the discrete envs' episodes
+NUM_FIT, NUM_PILOT, NUM_RANDOM_DIRECTIONS, MAX_Z = 32, 64, 3, 4.0
+POLICY_SCALE = 30.0
 
 assert_same = np.testing.assert_array_equal
 
@@ -51,10 +67,11 @@ def first_kernel(params):
     return np.asarray(params["params"]["MLP_0"]["Dense_0"]["kernel"])
 
 
-def config(name):
-    """The tiny grid_world_1d config of every test that runs a baseline on collected data."""
+def config(name, env="grid_world_1d"):
+    """The tiny config of every test that runs a baseline on collected data."""
     return tiny_config(
-        "grid_world_1d",
+        env,
+        env_kwargs=MJX_KWARGS if env in SLOW_THEOREM_ENVS else TINY_ENVS[env],
         baseline=name,
         rollouts_per_input=K,
         value_learning_rate=1e-2,
@@ -115,92 +132,136 @@ def steps():
 
 
 # --- the collected data ------------------------------------------------------------------------
-def policy_directions(key, params, num_hidden):
-    """``[D, ...]`` per leaf: the logit gap of the last layer, then Gaussian directions."""
-    leaves, treedef = jax.tree.flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    random = [
-        jax.random.normal(k, (NUM_RANDOM_DIRECTIONS, *x.shape))
-        for k, x in zip(keys, leaves, strict=True)
-    ]
-    gap = jax.tree.map(jnp.zeros_like, params)
-    gap["params"]["MLP_0"][f"Dense_{num_hidden}"]["bias"] = jnp.array([-1.0, 1.0])
-    gap = jax.tree.leaves(gap)
-    return jax.tree.unflatten(
-        treedef, [jnp.concatenate([g[None], r]) for g, r in zip(gap, random, strict=True)]
-    )
+class Collected(NamedTuple):
+    spec: EnvSpec
+    batches: BaselineBatch  # NUM_FIT + THEOREM_SAMPLES[env] batches, host arrays (keys on device)
+    scores: np.ndarray  # [S, D, n, k, T]: d/de log pi(a_t | s_t; theta + e v), 0 at masked steps
+    rewards: np.ndarray  # [S, n, k, T], scaled as the returns are
+    gamma: float
+
+
+@functools.cache
+def spec_of(env):
+    return Trainer(config("state", env)).spec
+
+
+def fixed_random_policy(trainer, state):
+    """The trainer's initial policy with its output layer scaled by POLICY_SCALE.
+
+    The output layer starts at 0.01 times the usual scale: a near-uniform policy whose gradient
+    nearly vanishes on load_balance_2 (two identical servers: by symmetry, no preference for
+    either server changes the return). Scaled, the policy clearly depends on the state, and the
+    leaking control of section 7 has a gradient to leak."""
+    params = jax.tree.map(lambda x: x, state.policy_params)  # a copy of the nested dicts
+    mlp = params["params"]["MLP_0"]
+    last = f"Dense_{len(trainer.cfg.hidden_sizes)}"
+    mlp[last] = jax.tree.map(lambda x: POLICY_SCALE * x, mlp[last])
+    return state.replace(policy_params=params)
+
+
+def log_probs(trainer, params, traj, batch):
+    """``log pi(a_t | s_t)`` of the collected actions under ``params``, 0 at masked steps."""
+    out = trainer.policy_net.apply(params, batch.obs)
+    return trainer.dist.log_prob(out, traj.action) * traj.mask
+
+
+def policy_directions(key, trainer, state, gaussian):
+    """``[D, ...]`` per leaf: the policy gradient, estimated on NUM_PILOT batches of its own
+    with the group baseline's advantages (the direction along which a leak of the rollout's
+    own return shows most: that leak's mean is the policy gradient), then ``gaussian``."""
+
+    def pilot(key):
+        traj, batch = trainer.collect(state, key)
+        advantage = batch.returns - leave_one_out_mean(batch.returns)
+        log_prob = lambda p: jnp.sum(log_probs(trainer, p, traj, batch) * advantage)
+        return jax.grad(log_prob)(state.policy_params)
+
+    gradient = jax.lax.map(pilot, jax.random.split(key, NUM_PILOT))
+    return jax.tree.map(lambda g, r: jnp.concatenate([g.mean(0)[None], r]), gradient, gaussian)
+
+
+def gaussian_directions(trainer, seed):
+    """NUM_RANDOM_DIRECTIONS Gaussian directions of the policy parameters, drawn on the host:
+    drawn inside the compiled program, they would cost seconds of XLA compile per env."""
+    obs = jnp.zeros(trainer.spec.obs_size)
+    shapes = jax.eval_shape(trainer.policy_net.init, jax.random.key(0), obs)
+    rng = np.random.default_rng(seed)
+    draw = lambda x: rng.standard_normal((NUM_RANDOM_DIRECTIONS, *x.shape)).astype(np.float32)
+    return jax.tree.map(draw, shapes)
+
+
+def collect(env):
+    """NUM_FIT + THEOREM_SAMPLES[env] batches of ``Trainer.collect`` at one fixed random policy,
+    with inputs drawn from the multi baseline's fixed pool: Theorem 1 holds given each input
+    sequence, so these batches serve every baseline (and one compile per env serves them all)."""
+    cfg = config("multi", env)
+    trainer = Trainer(cfg)
+
+    def sample(key, gaussian):
+        k_init, k_pilot, k_batches = jax.random.split(key, 3)
+        state = fixed_random_policy(trainer, trainer.init(k_init))
+        params = state.policy_params
+        directions = policy_directions(k_pilot, trainer, state, gaussian)
+
+        def one(key):
+            traj, batch = trainer.collect(state, key)
+            log_prob = lambda p: log_probs(trainer, p, traj, batch)
+            scores = jax.vmap(lambda v: jax.jvp(log_prob, (params,), (v,))[1])(directions)
+            recomputed = jnp.max(jnp.abs(log_prob(params) - traj.log_prob * traj.mask))
+            return batch, scores, traj.reward / trainer.reward_scale, recomputed
+
+        keys = jax.random.split(k_batches, NUM_FIT + THEOREM_SAMPLES[env])
+        return jax.lax.map(one, keys)
+
+    gaussian = gaussian_directions(trainer, 21)
+    batches, scores, rewards, recomputed = jax.jit(sample)(jax.random.key(21), gaussian)
+    assert float(jnp.max(recomputed)) < 1e-5  # the scores are those of the acting policy
+    assert batches.obs.shape[1:] == (N, K, trainer.spec.episode_length, trainer.spec.obs_size)
+    # host copies, for cheap slicing; this also drops grid_world's weak-typed input
+    # features (z is built from Python floats), which would recompile every step below
+    batches = jax.tree.map(lambda x: x if is_key(x) else np.asarray(x), batches)
+    return Collected(trainer.spec, batches, np.asarray(scores), np.asarray(rewards), cfg.gamma)
 
 
 @pytest.fixture(scope="module")
 def collected():
-    """For fresh inputs (pooled=False) and for the multi baseline's fixed pool (True): the
-    spec, NUM_FIT + NUM_SAMPLES batches of ``Trainer.collect`` at one fixed random policy,
-    each batch's per-step directional scores ``d/de log pi(a_t | s_t; theta + e v)`` for the
-    directions v (0 at masked steps, ``[S, D, n, k, T]``), the scaled rewards, and gamma."""
-    out = {}
-    for pooled in (False, True):
-        cfg = config("multi" if pooled else "state")
-        trainer = Trainer(cfg)
+    """env -> its ``Collected``, drawn on first use."""
+    cache = {}
 
-        def sample(key, trainer=trainer, cfg=cfg):
-            k_init, k_dirs, k_batches = jax.random.split(key, 3)
-            state = trainer.init(k_init)
-            params = state.policy_params
-            directions = policy_directions(k_dirs, params, len(cfg.hidden_sizes))
+    def get(env):
+        if env not in cache:
+            cache[env] = collect(env)
+        return cache[env]
 
-            def one(key):
-                traj, batch = trainer.collect(state, key)
-
-                def log_prob(p):
-                    out = trainer.policy_net.apply(p, batch.obs)
-                    return trainer.dist.log_prob(out, traj.action) * traj.mask
-
-                scores = jax.vmap(lambda v: jax.jvp(log_prob, (params,), (v,))[1])(directions)
-                recomputed = jnp.max(jnp.abs(log_prob(params) - traj.log_prob * traj.mask))
-                return batch, scores, traj.reward / trainer.reward_scale, recomputed
-
-            keys = jax.random.split(k_batches, NUM_FIT + NUM_SAMPLES)
-            return jax.lax.map(one, keys)
-
-        batches, scores, rewards, recomputed = jax.jit(sample)(jax.random.key(20 + int(pooled)))
-        assert float(jnp.max(recomputed)) < 1e-5  # the scores are those of the acting policy
-        assert batches.obs.shape[1:] == (N, K, T, trainer.spec.obs_size)
-        # host copies, for cheap slicing; this also drops grid_world's weak-typed input
-        # features (z is built from Python floats), which would recompile every step below
-        batches = jax.tree.map(lambda x: x if is_key(x) else np.asarray(x), batches)
-        out[pooled] = (trainer.spec, batches, np.asarray(scores), np.asarray(rewards), cfg.gamma)
-    return out
+    return get
 
 
 # --- 1. shapes and masks -----------------------------------------------------------------------
-# (That values() is finite and [n, k, T] on every collected batch, and equal to the trainer's
-# values_and_update, is checked on its 512 batches in section 7.) grid_world_1d's episodes
-# always last the horizon, so episodes that end early are made by hand: a collected batch
-# with a mask that is 0 from a per-rollout end step on, and returns recomputed from its
-# rewards as the trainer does (``discounted_returns`` zeroes them there).
+# (That the trainer's values_and_update gives finite values on every collected batch of every
+# env of section 7 is checked there.) grid_world_1d's episodes always last the horizon, so
+# episodes that end early are made by hand: a collected batch with a mask that is 0 from a
+# per-rollout end step on, and returns recomputed from its rewards as the trainer does
+# (``discounted_returns`` zeroes them there).
 ENDS = np.array([[12, 5, 1, 9], [3, 12, 7, 10]])  # steps taken before each episode ended
 
 
 @pytest.fixture(scope="module")
 def ended(collected):
-    """pooled -> (spec, the first collected batch with the episode ends of ENDS, its scaled
+    """(spec, grid_world_1d's first collected batch with the episode ends of ENDS, its scaled
     rewards, gamma)."""
-    out = {}
-    for pooled, (spec, batches, _, rewards, gamma) in collected.items():
-        batch, rewards = tree_index(batches, 0), rewards[0]
-        assert np.all(batch.mask == 1.0)  # no early ends of its own
-        mask = (np.arange(T) < ENDS[..., None]).astype(np.float32)
-        returns = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))(
-            rewards, mask, gamma
-        )
-        batch = batch._replace(mask=mask, returns=np.asarray(returns))
-        out[pooled] = spec, batch, rewards, gamma
-    return out
+    spec, batches, _, rewards, gamma = collected("grid_world_1d")
+    batch, rewards = tree_index(batches, 0), rewards[0]
+    assert np.all(batch.mask == 1.0)  # no early ends of its own
+    mask = (np.arange(T) < ENDS[..., None]).astype(np.float32)
+    returns = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))(
+        rewards, mask, gamma
+    )
+    return spec, batch._replace(mask=mask, returns=np.asarray(returns)), rewards, gamma
 
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_values_are_finite_n_k_t_with_episodes_that_end_early(ended, steps, name):
-    spec, batch, _, _ = ended[name == "multi"]
+    spec, batch, _, _ = ended
     baseline, step = steps(name)
     values, update_values, _, metrics = step(compiled_init(baseline, 1, spec), batch)
     assert values.shape == (N, K, T) and np.all(np.isfinite(values))
@@ -210,7 +271,7 @@ def test_values_are_finite_n_k_t_with_episodes_that_end_early(ended, steps, name
 
 
 def test_group_counts_an_ended_rollout_with_return_to_go_zero(ended, steps):
-    _, batch, rewards, gamma = ended[False]
+    _, batch, rewards, gamma = ended
     # reference: the return-to-go over the steps actually taken, 0 once the episode has ended
     returns = np.zeros((N, K, T))
     for i, j in itertools.product(range(N), range(K)):
@@ -234,7 +295,7 @@ def test_group_counts_an_ended_rollout_with_return_to_go_zero(ended, steps):
 def test_masked_steps_do_not_enter_the_value_loss_or_the_update(ended, steps, name):
     """Returns and observations at masked steps change neither the loss, nor the update, nor
     the values of the valid steps."""
-    spec, batch, _, _ = ended[name == "multi"]
+    spec, batch, _, _ = ended
     off = 1.0 - batch.mask
     perturbed = batch._replace(
         returns=batch.returns + 100.0 * off, obs=batch.obs + 50.0 * off[..., None]
@@ -342,9 +403,9 @@ def test_meta_adaptation_lowers_the_held_out_value_loss():
 
 
 # --- 5. multi -------------------------------------------------------------------------------------
-def test_multi_values_come_from_the_network_of_the_input_index(collected, steps):
+def test_multi_values_come_from_the_network_of_the_input_index(steps):
     multi, step = steps("multi")
-    state = compiled_init(multi, 13, collected[True][0])
+    state = compiled_init(multi, 13, spec_of("grid_world_1d"))
     batch = random_batch(14, index=(1, 0))
     v = np.asarray(step(state, batch)[0])
     for row, net in enumerate((1, 0)):
@@ -360,9 +421,9 @@ def test_multi_values_come_from_the_network_of_the_input_index(collected, steps)
     assert_same(v_shifted[1], v[1])
 
 
-def test_multi_update_touches_only_the_networks_of_the_batch(collected, steps):
+def test_multi_update_touches_only_the_networks_of_the_batch(steps):
     multi, step = steps("multi")
-    state = compiled_init(multi, 15, collected[True][0])
+    state = compiled_init(multi, 15, spec_of("grid_world_1d"))
     batch = random_batch(16, index=(2, 0))
     new = step(state, batch)[2]
     # network 1 was not in the batch: params and its whole Adam state are bit-identical
@@ -386,9 +447,9 @@ def test_multi_update_touches_only_the_networks_of_the_batch(collected, steps):
 
 
 # --- 6. lstm --------------------------------------------------------------------------------------
-def test_lstm_value_at_t_reads_only_inputs_from_t_on(collected, steps):
+def test_lstm_value_at_t_reads_only_inputs_from_t_on(steps):
     lstm, step = steps("lstm")
-    state = compiled_init(lstm, 17, collected[False][0])
+    state = compiled_init(lstm, 17, spec_of("grid_world_1d"))
     batch = random_batch(18)
     t0 = 6
     v = np.asarray(step(state, batch)[0])
@@ -403,24 +464,40 @@ def test_lstm_value_at_t_reads_only_inputs_from_t_on(collected, steps):
     assert np.all(moved[..., t0] > 1e-6) and np.all(moved.max(-1) > 1e-3)  # z_t0: t <= t0
 
 
-# --- 7. Theorem 1: E[sum_t grad log pi(a_t | s_t) b_t] = 0 ----------------------------------------
-# The setting. One fixed random policy on tiny grid_world_1d (n=2 inputs x k=4 rollouts,
-# horizon 12); each sample is one batch of Trainer.collect, reduced to its projections
-# sum_t (d/de log pi(a_t | s_t; theta + e v)) b_t on 4 fixed directions v of the policy
-# parameters: the last layer's logit gap (along which the policy gradient is largest: raising
-# P(+1) raises every reward) and 3 Gaussian ones. The baseline learns as in training: the
-# values of batch s come from ``values_and_update`` with the state fitted on batches < s,
-# which are independent of batch s, so each term has conditional mean 0 (a martingale
-# difference sequence) and the usual standard error of the mean applies. The first NUM_FIT
-# batches only fit the baseline, so that it is not trivial.
+# --- 7. Theorem 1: E[sum_t grad log pi(a_t | s_t) b_t] = 0, on every discrete env -------------
+# The setting. On each discrete env (tiny sizes, n=2 inputs x k=4 rollouts) and on
+# walker2d_wind (24-step episodes, Gaussian policy; slow), one fixed random policy
+# (``fixed_random_policy``); each sample is one batch of Trainer.collect, reduced to its
+# projections sum_t (d/de log pi(a_t | s_t; theta + e v)) b_t on 4 fixed directions v of the
+# policy parameters: the policy gradient (estimated on pilot batches of its own) and 3 Gaussian
+# ones. The baseline learns as in training: the values of batch s come from
+# ``values_and_update`` with the state fitted on batches < s, which are independent of batch
+# s's actions given its inputs, so each term has conditional mean 0 (a martingale difference
+# sequence) and the usual standard error of the mean applies. The first NUM_FIT batches only
+# fit the baseline, so that it is not trivial.
+# One compile per baseline. Every env's batches are zero-padded to PAD, the largest of these
+# shapes (abr's 25 observations, load balancing's 2 input features, 24 steps): padded steps
+# have mask 0 and padded observation and feature columns are always 0, so they change what a
+# baseline computes at the real steps only by the input sizes of its networks.
 # How many samples. The z-score of a fixed bias grows as sqrt(samples). Measured with these
-# keys at 512 batches, the leaking control b_t = G_t lands 66 standard errors from 0 on the
-# logit-gap direction (8 to 37 on the random ones), and a legitimate baseline (group) plus a
-# quarter of G_t still lands 15 away: 512 detects the control with a wide margin (by the
-# sqrt rule 64 batches would still give about 23), while the whole test stays cheap
-# (compiling, not sampling, is its cost). An unbiased baseline crosses 4 standard errors on
-# one of the 4 projections with probability about 2.5e-4; the keys are fixed, so the outcome
-# is deterministic.
+# keys, the leaking control b_t = G_t (the rollout's own return-to-go, whose mean projection
+# is the policy gradient itself) lands, on the gradient direction, 53 standard errors from 0
+# on grid_world_1d at 512 batches, 15 on load_balance at 1024, 27 on abr at 512 and 12 on
+# load_balance_2 at 4096 (two identical servers and Pareto job sizes of infinite variance
+# make its return mostly input noise and its gradient small: it needs the most batches,
+# which are cheap, compiling being the cost), and about 35 on walker2d_wind at 256; every
+# count detects the control by a margin of 2 MAX_Z or more. The group baseline plus a quarter
+# of G_t lands 12 away on grid_world_1d (checked), 4 to 6 on the others. An unbiased baseline
+# crosses 4 standard errors on one of the 4 projections with probability about 2.5e-4 (the
+# legitimate ones stay within 1.7 here, 2.3 on walker2d_wind); the keys are fixed, so the
+# outcome is deterministic.
+# The other MJX envs are left out for their compile cost (CI runs slow tests too): the
+# continuous code path they would add (Gaussian policy, early ends in masks) is walker's.
+THEOREM_ENVS = list(THEOREM_SAMPLES)
+PAD = EnvSpec(obs_size=25, input_feature_size=2, episode_length=24)
+CHUNK = 32  # batches per call of the compiled scan; divides NUM_FIT and every sample count
+
+
 def z_scores(samples):
     samples = np.asarray(samples, np.float64)
     return samples.mean(0) / (samples.std(0, ddof=1) / np.sqrt(len(samples)))
@@ -431,36 +508,104 @@ def projections(scores, values):
     return np.sum(np.asarray(scores) * np.asarray(values)[:, None], axis=(2, 3, 4))
 
 
-@pytest.mark.parametrize("name", BASELINES)
-def test_no_baseline_biases_the_policy_gradient(collected, steps, name):
-    spec, batches, scores, _, _ = collected[name == "multi"]
-    baseline, step = steps(name)
-    state = compiled_init(baseline, 21, spec)
-    values, update_values = [], []
-    for s in range(NUM_FIT + NUM_SAMPLES):  # the trainer's sequence of values_and_update
-        v, uv, state, _ = step(state, tree_index(batches, s))
+def padded(batches: BaselineBatch, spec: EnvSpec) -> BaselineBatch:
+    """Batches ``[C, n, k, T, ...]`` of an env zero-padded to PAD (mask 0 at padded steps)."""
+    steps = PAD.episode_length - spec.episode_length
+
+    def pad(x, time_axis, columns=0):
+        widths = [(0, 0)] * x.ndim
+        widths[time_axis] = (0, steps)
+        if columns:
+            widths[-1] = (0, columns)
+        return np.pad(x, widths)
+
+    return batches._replace(
+        obs=pad(batches.obs, 3, PAD.obs_size - spec.obs_size),
+        returns=pad(batches.returns, 3),
+        mask=pad(batches.mask, 3),
+        input_features=pad(
+            batches.input_features, 2, PAD.input_feature_size - spec.input_feature_size
+        ),
+    )
+
+
+@functools.cache
+def theorem_scan(name):
+    """``config(name)``'s baseline and ``values_and_update`` scanned over CHUNK batches,
+    compiled once (at PAD) for every env."""
+    baseline = make_baseline(config(name))
+
+    def run(state, batches):
+        def body(state, batch):
+            values, state, _ = baseline.values_and_update(state, batch)
+            return state, values
+
+        return jax.lax.scan(body, state, batches)
+
+    return baseline, jax.jit(run)
+
+
+def trainer_values(name, data: Collected) -> np.ndarray:
+    """The values the trainer's sequence of ``values_and_update`` gives every batch of
+    ``data``, ``[S, n, k, T]``."""
+    baseline, run = theorem_scan(name)
+    state = compiled_init(baseline, 21, PAD)
+    num = len(data.scores)
+    values = []
+    for start in range(0, num, CHUNK):
+        chunk = jax.tree.map(lambda x, s=start: x[s : s + CHUNK], data.batches)
+        state, v = run(state, padded(chunk, data.spec))
         values.append(np.asarray(v))
-        update_values.append(np.asarray(uv))
-    values, update_values = np.stack(values)[NUM_FIT:], np.stack(update_values)[NUM_FIT:]
-    returns = batches.returns[NUM_FIT:]
-    assert values.shape == returns.shape == (NUM_SAMPLES, N, K, T)
-    assert np.all(np.isfinite(values))
-    np.testing.assert_allclose(update_values, values, rtol=1e-5, atol=1e-6)
-    if name != "state":
-        # not trivial: an input-dependent baseline explains a good part of the return (the
-        # state baseline cannot here: E[G_t | s_t] is about 0 for every state, appendix A)
-        explained = 1.0 - np.mean((returns - values) ** 2) / np.var(returns)
-        assert explained > 0.1, explained
-    z = z_scores(projections(scores[NUM_FIT:], update_values))
-    assert np.all(np.abs(z) < MAX_Z), z
+    return np.concatenate(values)[..., : data.spec.episode_length]
 
 
-def test_the_unbiasedness_check_detects_a_baseline_that_reads_its_own_return(collected):
-    _, batches, scores, _, _ = collected[False]
-    returns, scores = batches.returns[NUM_FIT:], scores[NUM_FIT:]
-    z = z_scores(projections(scores, returns))  # b_t = G_t of the rollout itself
-    assert np.any(np.abs(z) > MAX_Z), z
-    assert abs(z[0]) > 10 * MAX_Z, z  # with a wide margin on the logit-gap direction
-    # a legitimate baseline (group) plus a quarter of the rollout's own G_t is detected too
-    z_partial = z_scores(projections(scores, leave_one_out_mean(returns) + 0.25 * returns))
-    assert np.any(np.abs(z_partial) > MAX_Z), z_partial
+@pytest.mark.parametrize(
+    "env",
+    [
+        pytest.param(e, marks=pytest.mark.slow if e in SLOW_THEOREM_ENVS else ())
+        for e in THEOREM_ENVS
+    ],
+)
+def test_no_baseline_biases_the_policy_gradient(collected, env):
+    """Theorem 1 on ``env``: for every baseline, over the batches, the mean of
+    sum_t score_t b_t is within MAX_Z standard errors of 0 on every direction, for the values
+    the trainer would use; while the negative control, b_t = G_t (the rollout's own
+    return-to-go, which depends on its own actions from t on; its mean projection is the
+    policy gradient), lands far outside, so the check has the power to fail here.
+
+    One test per env, not per (env, baseline): under pytest-xdist each env's batches are then
+    collected (and compiled) by one worker only."""
+    data = collected(env)
+    scores = data.scores[NUM_FIT:]
+    returns, mask = data.batches.returns[NUM_FIT:], data.batches.mask[NUM_FIT:]
+    z = z_scores(projections(scores, returns))
+    assert abs(z[0]) > 2 * MAX_Z, z  # with a margin, on the policy-gradient direction
+    if env == "grid_world_1d":
+        # a legitimate baseline (group) plus a quarter of the rollout's own G_t is detected too
+        partial = jax.vmap(leave_one_out_mean)(returns) + 0.25 * returns
+        z_partial = z_scores(projections(scores, partial))
+        assert np.any(np.abs(z_partial) > MAX_Z), z_partial
+
+    failures = []
+    for name in BASELINES:
+        values = trainer_values(name, data)[NUM_FIT:]
+        assert (
+            values.shape == returns.shape == (THEOREM_SAMPLES[env], N, K, data.spec.episode_length)
+        )
+        if not np.all(np.isfinite(values)):
+            failures.append(f"{name}: non-finite values")
+            continue
+        z = z_scores(projections(scores, values))
+        if not np.all(np.abs(z) < MAX_Z):
+            failures.append(f"{name}: biased, z = {z}")
+        if name != "state" and env not in SLOW_THEOREM_ENVS:
+            # not trivial: an input-dependent baseline explains a good part of the return (the
+            # state baseline need not: on grid_world_1d, E[G_t | s_t] hardly depends on s_t;
+            # nor need any on walker2d_wind, whose return 24 steps of wind hardly move)
+            mean = np.sum(mask * returns) / np.sum(mask)
+            explained = 1.0 - np.sum(mask * (returns - values) ** 2) / np.sum(
+                mask * (returns - mean) ** 2
+            )
+            if explained <= 0.1:
+                failures.append(f"{name}: trivial, explains {explained:.3f} of the variance")
+    assert not failures, failures
