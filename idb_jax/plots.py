@@ -85,6 +85,7 @@ def pg_variance_bars(results: Mapping[str, Mapping[str, float]], path: str | Pat
             if state:
                 ax.annotate(f"{state / v:.1f}x", (i, v), ha="center", va="bottom", fontsize=7)
         ax.tick_params(axis="x", labelsize=8)
+    fig.suptitle("labels: variance with state / variance with this baseline", fontsize=8)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=130)
