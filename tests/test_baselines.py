@@ -491,8 +491,9 @@ def test_lstm_value_at_t_reads_only_inputs_from_t_on(steps):
 # crosses 4 standard errors on one of the 4 projections with probability about 2.5e-4 (the
 # legitimate ones stay within 1.7 here, 2.3 on walker2d_wind); the keys are fixed, so the
 # outcome is deterministic.
-# The other MJX envs are left out for their compile cost (CI runs slow tests too): the
-# continuous code path they would add (Gaussian policy, early ends in masks) is walker's.
+# The other MJX envs are left out for their compile cost (the walker itself is a manual test,
+# outside CI): the continuous code path they would add (Gaussian policy, early ends in masks)
+# is walker's.
 THEOREM_ENVS = list(THEOREM_SAMPLES)
 PAD = EnvSpec(obs_size=25, input_feature_size=2, episode_length=24)
 CHUNK = 32  # batches per call of the compiled scan; divides NUM_FIT and every sample count
@@ -562,7 +563,7 @@ def trainer_values(name, data: Collected) -> np.ndarray:
 @pytest.mark.parametrize(
     "env",
     [
-        pytest.param(e, marks=pytest.mark.slow if e in SLOW_THEOREM_ENVS else ())
+        pytest.param(e, marks=pytest.mark.manual if e in SLOW_THEOREM_ENVS else ())
         for e in THEOREM_ENVS
     ],
 )

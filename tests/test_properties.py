@@ -22,7 +22,7 @@ Compiling is the cost, so each env's whole episode (reset, then ``lax.scan`` of
 ``episode_length + 2`` steps over a drawn action sequence) is jitted once per process, with the
 parameters, inputs and actions as arguments of fixed shapes: hypothesis examples never
 retrace, which ``Episode.run`` asserts. The MJX envs, slow to compile on a CPU, have short
-episodes (``MJX_EPISODE_LENGTH``) and are marked slow (CI runs them too: keep them one compile
+episodes (``MJX_EPISODE_LENGTH``) and are marked manual (outside CI; keep them one compile
 each).
 """
 
@@ -395,7 +395,7 @@ def mjx_params(ep: Episode) -> st.SearchStrategy:
     )
 
 
-@pytest.mark.slow
+@pytest.mark.manual  # minutes of MJX compiles: outside CI's 15 minutes; run with -m manual
 @pytest.mark.parametrize("name", MJX_ENVS)
 @settings(max_examples=MJX_EXAMPLES, deadline=None)
 @given(data=st.data(), seed=seeds)

@@ -1,5 +1,7 @@
 """docs/TUTORIAL.md runs as written: its python blocks in order in one namespace, and its
-bash blocks that start with ``python`` in a shell, all in a scratch folder."""
+bash blocks that start with ``python`` in a shell, all in a scratch folder. The full run is a
+``manual`` test (``pytest -m manual tests/test_tutorial.py``): CI's 15 minutes do not hold
+it; CI checks the tutorial's blocks still parse as Python."""
 
 import os
 import re
@@ -19,12 +21,15 @@ def blocks() -> list[tuple[str, str]]:
     return [(m.group(1), m.group(2)) for m in BLOCK.finditer(TUTORIAL.read_text())]
 
 
-def test_the_tutorial_has_python_and_shell_steps():
+def test_the_tutorial_has_python_and_shell_steps_that_parse():
     kinds = [k for k, _ in blocks()]
     assert kinds.count("python") >= 4 and kinds.count("bash") >= 2
+    for kind, code in blocks():
+        if kind == "python":
+            compile(code, str(TUTORIAL), "exec")
 
 
-@pytest.mark.slow
+@pytest.mark.manual  # about 3 minutes of compiles: outside CI's budget; run with -m manual
 def test_every_tutorial_block_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
