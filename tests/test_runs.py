@@ -1,6 +1,7 @@
 """Run folders, config files, checkpoints and resume, the divergence guard, the CLI, and
 sharding over devices."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -40,7 +41,8 @@ def finished_run(tmp_path_factory):
     """One tiny run written to a folder (6 iterations, evaluations every 2)."""
     path = tmp_path_factory.mktemp("run") / "r"
     cfg = tiny_config(num_iterations=6, eval_every=2)
-    return path, cfg, train(cfg, run_dir=path)
+    tensorboard = importlib.util.find_spec("tensorboardX") is not None
+    return path, cfg, train(cfg, run_dir=path, tensorboard=tensorboard)
 
 
 def test_a_run_folder_holds_config_logs_checkpoints_and_a_plot(finished_run):
@@ -178,7 +180,7 @@ def test_seeds_or_inputs_sharded_over_four_devices_match_one_device():
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
 
 
-def test_tensorboard_logging_writes_event_files(tmp_path):
+def test_tensorboard_logging_writes_event_files(finished_run):
     pytest.importorskip("tensorboardX")
-    train(tiny_config(num_iterations=2, eval_every=2), run_dir=tmp_path / "r", tensorboard=True)
-    assert list((tmp_path / "r" / "tensorboard").glob("events.out.tfevents.*"))
+    path, _, _ = finished_run
+    assert list((path / "tensorboard").glob("events.out.tfevents.*"))
