@@ -47,10 +47,7 @@ def learning_curves(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def policy_grid(trainer, params, size: int = 41) -> tuple[np.ndarray, list[float]]:
@@ -87,10 +84,7 @@ def pg_variance_bars(results: Mapping[str, Mapping[str, float]], path: str | Pat
         ax.tick_params(axis="x", labelsize=8)
     fig.suptitle("labels: variance with state / variance with this baseline", fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def abr_timeline(
@@ -121,10 +115,7 @@ def abr_timeline(
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def policy_heatmaps(
@@ -144,7 +135,11 @@ def policy_heatmaps(
         ax.set_ylabel("work at server 2")
     fig.colorbar(im, ax=axes[0].tolist(), label="P(send to server 1)")
     fig.suptitle(title, fontsize=10)
+    return _save(fig, path, bbox_inches="tight")
+
+
+def _save(fig, path: str | Path, **kwargs) -> Path:
     path = Path(path)
-    fig.savefig(path, dpi=130, bbox_inches="tight")
+    fig.savefig(path, dpi=130, **kwargs)
     plt.close(fig)
     return path

@@ -114,11 +114,11 @@ class RunWriter:
         write_atomic(self.path / HEURISTICS, json.dumps(scores, indent=2) + "\n")
 
     def _truncate(self, iteration: int) -> None:
+        kept = {}
         for name in (METRICS, EVALUATIONS):
-            rows = read_jsonl(self.path / name)
-            kept = "".join(json.dumps(r) + "\n" for r in rows if r["iteration"] <= iteration)
-            write_atomic(self.path / name, kept)
-        rows = read_jsonl(self.path / METRICS)
+            kept[name] = [r for r in read_jsonl(self.path / name) if r["iteration"] <= iteration]
+            write_atomic(self.path / name, "".join(json.dumps(r) + "\n" for r in kept[name]))
+        rows = kept[METRICS]
         self._columns = list(rows[0]) if rows else None
         write_atomic(self.path / METRICS_CSV, _csv(rows, self._columns) if rows else "")
 
