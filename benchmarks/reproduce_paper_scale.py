@@ -4,6 +4,8 @@ optionally a sweep of the entropy schedule, each baseline as its own ``train.py`
 folder.
 
     python benchmarks/reproduce_paper_scale.py --time-limit 540    # call again to continue
+    python benchmarks/reproduce_paper_scale.py --env walker2d_wind --sweep \
+        --train-args "--algo trpo --gamma 0.99 --hidden-sizes 128 64" --root runs/walker_trpo
 
 Runs that are not finished when ``--time-limit`` seconds have passed are stopped (their
 last checkpoint stays); calling the script again resumes them from it, so a long comparison
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -47,6 +50,7 @@ def command(args, baseline: str, run_dir: Path) -> list[str]:
         "--checkpoint-every", "1",
         "--progress", "lines",
     ]  # fmt: skip
+    cmd += shlex.split(args.train_args)
     if args.sweep:
         cmd += ["--sweep", *args.sweep]
     return cmd
@@ -155,6 +159,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--eval-every", type=int, default=500)
     p.add_argument("--sweep", nargs="*", default=["entropy_start=1,0.1,0.01"],
                    help="train.py --sweep items (none: the paper's schedule alone)")  # fmt: skip
+    p.add_argument("--train-args", default="",
+                   help="more train.py flags for new runs, one string, e.g. "
+                        "'--algo trpo --gamma 0.99 --hidden-sizes 128 64'")  # fmt: skip
     p.add_argument("--root", type=Path, default=Path("runs/paper_scale"))
     p.add_argument("--time-limit", type=float, default=float("inf"), help="seconds")
     p.add_argument("--memory-fraction", type=float, default=None,
