@@ -61,6 +61,10 @@ class InputDrivenEnv(abc.ABC):
         """
         return jax.vmap(lambda k: self.sample_inputs(k, params))(jax.random.split(key, num))
 
+    may_end_early: ClassVar[bool] = False
+    """Whether an episode can end before ``episode_length`` (a walker that falls): training then
+    stops each batch of rollouts once all its episodes have ended (``TrainConfig.early_exit``)."""
+
     # --- dynamics ---------------------------------------------------------------------------
     @abc.abstractmethod
     def reset(self, key: jax.Array, params: PyTree, inputs: PyTree) -> tuple[jax.Array, PyTree]:

@@ -66,6 +66,8 @@ class Trainer:
         self.cfg = cfg
         self.env = envs.make(cfg.env, **cfg.env_kwargs)
         self.env_params = self.env.default_params
+        early = self.env.may_end_early if cfg.early_exit is None else cfg.early_exit
+        self.early_exit = bool(early) and cfg.unroll == 1
         self.policy_net, self.dist = make_policy(self.env, self.env_params, cfg.hidden_sizes)
         self.algo = make_algorithm(cfg, self.policy_net, self.dist)
         self.baseline = make_baseline(cfg)
@@ -167,6 +169,7 @@ class Trainer:
             k_roll,
             cfg.rollouts_per_input,
             unroll=cfg.unroll,
+            early_exit=self.early_exit,
         )
         obs = state.obs_stats.normalize(traj.obs)
         returns = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))(
@@ -228,7 +231,12 @@ class Trainer:
         """Undiscounted return of one rollout per test input, ``[num_test_inputs]``."""
         num = jax.tree.leaves(test_inputs)[0].shape[0]
         keys = jax.random.split(jax.random.fold_in(test_key(self.cfg.test_seed), 1), num)
-        run = lambda z, k: rollout(self.env, self.env_params, policy, z, k, unroll=self.cfg.unroll)
+
+        def run(z, k):
+            return rollout(
+                self.env, self.env_params, policy, z, k, None, self.cfg.unroll, self.early_exit
+            )
+
         return episode_returns(jax.vmap(run)(test_inputs, keys))
 
     def evaluate(self, state: TrainState, test_inputs: Any) -> jax.Array:

@@ -105,6 +105,7 @@ class Walker2dWind(InputDrivenEnv):
 
     discrete = False
     name = "walker2d_wind"
+    may_end_early = True  # the walker falls
 
     def __init__(self, **overrides: Any):
         super().__init__(**overrides)
