@@ -9,10 +9,13 @@ taken between the first call (whose chunk includes the compile) and the last. Br
 training.agents.ppo.train`` with ``num_envs = --num-envs``, ``run_evals=False`` (no evaluation
 rollouts in the timed loop), timed the same way from its ``progress_fn``.
 
-Two counts of our steps. *Simulated*: every step of the n x k x T rollouts, as the hardware
-runs them (a walker that falls keeps being stepped, masked out, until the episode's T steps are
-done). *Valid*: the steps before each episode ended, the training data (``env_steps`` of our
-metrics). Brax auto-resets, so every step it simulates is valid. With ``--no-termination`` both
+Two counts of our steps. *Valid*: the steps before each episode ended, the training data
+(``env_steps`` of our metrics); Brax auto-resets, so every step it simulates is valid, and
+valid steps are what the two sides are compared on. *Simulated* (``--early-exit off`` only):
+every step of the n x k x T rollouts, as the hardware runs them when a walker that falls keeps
+being stepped, masked out, until the episode's T steps are done. By default (``auto``) the
+walker's rollouts stop once every episode of the batch has ended (``TrainConfig.early_exit``),
+so the simulated count is not n x k x T and is not reported. With ``--no-termination`` both
 sides never end an episode early (ours: healthy ranges wide open; Brax:
 ``terminate_when_unhealthy=False``), and the two counts agree.
 
@@ -175,6 +178,7 @@ def ours_config(baseline: str, args) -> TrainConfig:
         ppo_epochs=args.ppo_epochs,
         ppo_minibatches=args.ppo_minibatches,
         unroll=args.unroll,
+        early_exit={"auto": None, "on": True, "off": False}[args.early_exit],
     )
 
 
@@ -203,6 +207,9 @@ def run_ours(baseline: str, args) -> dict:
     total_s = time.perf_counter() - t0
     simulated = rate_after_first(calls, "simulated")
     valid = rate_after_first(calls, "valid")
+    if trainer.early_exit:  # not n x k x T: the while loop stops when the batch is done
+        simulated = dict(simulated, steps_per_s=math.nan)
+        simulated["interval_steps_per_s"] = [math.nan for _ in simulated["interval_steps_per_s"]]
     out = {
         "config": {
             "num_inputs": cfg.num_inputs,
@@ -213,6 +220,7 @@ def run_ours(baseline: str, args) -> dict:
             "hidden_sizes": list(cfg.hidden_sizes),
             "iterations_per_chunk": cfg.eval_every,
             "num_test_inputs": cfg.num_test_inputs,
+            "early_exit": trainer.early_exit,
         },
         "simulated_steps_per_s": simulated["steps_per_s"],
         "valid_steps_per_s": valid["steps_per_s"],
@@ -224,7 +232,7 @@ def run_ours(baseline: str, args) -> dict:
         "compile_and_first_chunk_s": calls[0]["time"] - t0 if calls else math.nan,
         "total_s": total_s,
         "traces": trainer.traces,
-        "steady": _steady(simulated["interval_steps_per_s"]),
+        "steady": _steady(valid["interval_steps_per_s"]),
     }
     if args.measure_eval and len(calls) >= 2:
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
@@ -362,6 +370,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ppo-minibatches", type=int, default=32)
     parser.add_argument("--hidden", type=int, nargs="+", default=[128, 64])
     parser.add_argument("--unroll", type=int, default=1, help="ours: lax.scan unroll")
+    parser.add_argument("--early-exit", choices=("auto", "on", "off"), default="auto",
+                        help="ours: stop rollouts once all episodes ended")  # fmt: skip
     parser.add_argument("--brax-unroll-length", type=int, default=20)
     parser.add_argument("--brax-batch-size", type=int, default=512)
     parser.add_argument("--brax-num-minibatches", type=int, default=32)
@@ -424,7 +434,6 @@ def main(argv: list[str] | None = None) -> dict:
     if "meta" in out["ratio"]:
         out["target"] = {
             "meta_over_brax_at_least": 0.8,
-            "met_simulated": out["ratio"]["meta"]["simulated"] >= 0.8,
             "met_valid": out["ratio"]["meta"]["valid"] >= 0.8,
         }
 
