@@ -383,6 +383,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--skip-ours", action="store_true")
     parser.add_argument("--quick", action="store_true", help="tiny sizes for a CPU")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="also write the JSON here, after each measured side")  # fmt: skip
     args = parser.parse_args(argv)
     if args.quick:
         for name, value in QUICK.items():
@@ -415,9 +417,16 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio": {},
         "args": vars(args),
     }
+
+    def save() -> None:
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(out, default=str) + "\n")
+
     if not args.skip_ours:
         for baseline in args.baselines:
             out["ours"][baseline] = run_ours(baseline, args)
+            save()
     if not args.skip_brax:
         try:
             out["brax"] = run_brax(args)
@@ -458,8 +467,9 @@ def main(argv: list[str] | None = None) -> dict:
     for name, r in [*out["ours"].items(), ("brax", out["brax"] or {})]:
         if r and "steady" in r and not r["steady"]:
             print(f"  warning: {name}'s timed intervals differ by more than 1.5x (a recompile?)")
+    save()
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(out, default=str))
     return out
 
 

@@ -108,6 +108,8 @@ def summarize(args) -> dict:
             name = ", ".join(f"{k}={v:g}" for k, v in setting.items()) or "default"
             final = y[:, -1]
             out["runs"].setdefault(name, {})[baseline] = {
+                "curve_env_steps": ev["env_steps"].tolist(),
+                "curve_mean": y.mean(0).tolist(),
                 "iteration": int(ev["iteration"][-1]),
                 "env_steps": float(ev["env_steps"][-1]),
                 "final_mean": float(final.mean()),
@@ -117,11 +119,22 @@ def summarize(args) -> dict:
             }
             curves.setdefault(name, {})[baseline] = (ev["env_steps"], y)
     for name, results in out["runs"].items():
+        # Runs stopped at a time limit end at different step counts: compare them also at the
+        # last test every baseline reached (the latest evaluation at or before that many steps).
+        common = min(r["curve_env_steps"][-1] for r in results.values())
+        for record in results.values():
+            at = max(i for i, x in enumerate(record["curve_env_steps"]) if x <= common)
+            record["common_env_steps"] = record["curve_env_steps"][at]
+            record["mean_at_common_steps"] = record["curve_mean"][at]
         state = results.get("state")
         for record in results.values():
             if state:  # relative to |state|, so a gain is positive for costs and rewards alike
                 gain = (record["final_mean"] - state["final_mean"]) / abs(state["final_mean"])
                 record["gain_over_state"] = gain
+                ref = state["mean_at_common_steps"]
+                record["gain_over_state_at_common_steps"] = (
+                    record["mean_at_common_steps"] - ref
+                ) / abs(ref)
         tag = name.replace(", ", "_").replace("=", "")
         learning_curves(
             curves[name],
@@ -142,9 +155,15 @@ def table(summary: dict) -> str:
                 f"{100 * r['gain_over_state']:+6.1f} % vs state" if "gain_over_state" in r else ""
             )
             lines.append(
-                f"  {baseline:6s} it {r['iteration']:6d}  {r['final_mean']:14.1f} "
-                f"(+- {r['final_std_over_seeds']:10.1f} over seeds)  {gain}"
+                f"  {baseline:6s} it {r['iteration']:6d}  {r['env_steps']:12,.0f} steps  "
+                f"{r['final_mean']:14.1f} (+- {r['final_std_over_seeds']:10.1f} over seeds)  {gain}"
             )
+        common = min(r["common_env_steps"] for r in results.values())
+        lines.append(f"  at {common:,.0f} env steps (the last test every baseline reached):")
+        for baseline, r in sorted(results.items(), key=lambda kv: -kv[1]["mean_at_common_steps"]):
+            gain = r.get("gain_over_state_at_common_steps")
+            gain = "" if gain is None else f"{100 * gain:+6.1f} % vs state"
+            lines.append(f"  {baseline:6s} {r['mean_at_common_steps']:14.1f}  {gain}")
     lines += [f"  {k:36s} {v:14.1f}" for k, v in summary["heuristics"].items()]
     return "\n".join(lines)
 

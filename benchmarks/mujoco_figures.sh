@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Figure 4 (TRPO) or figure 7 (PPO) on one GPU: state, group, multi and meta as four train.py
+# processes side by side (reproduce_paper_scale.py), 3 seeds each in one program, with the
+# paper's settings (appendix K: gamma 0.99, lambda 1, 128-64 ReLU policy and value networks,
+# value lr 1e-3, KL bound 0.01; PPO as in OpenAI baselines: clip 0.2, Adam 3e-4, 10 epochs of
+# 32 minibatches; advantages standardized, no entropy bonus), tested every 20 iterations on
+# 100 unseen input sequences. Stops after SECONDS; running it again resumes from the runs'
+# last checkpoints. The summary compares the baselines at the last test all of them reached.
+#
+#     bash benchmarks/mujoco_figures.sh trpo 480                  # figure 4, walker2d_wind
+#     ENV=halfcheetah_tiles bash benchmarks/mujoco_figures.sh ppo 480 runs/mujoco
+#
+# ENV_KWARGS (JSON) and EXTRA (more train.py flags) change the setup, e.g. to try it on a CPU:
+#     ENV_KWARGS='{"episode_length": 30}' NUM_TEST=4 EVAL_EVERY=2 \
+#         bash benchmarks/mujoco_figures.sh ppo 240 /tmp/mujoco_try
+set -euo pipefail
+algo=${1:-trpo}
+seconds=${2:-480}
+root=${3:-runs/mujoco}
+env=${ENV:-walker2d_wind}
+common="--algo $algo --gamma 0.99 --gae-lambda 1 --hidden-sizes 128 64 --value-learning-rate 1e-3
+  --entropy-start 0 --entropy-end 0 --normalize-advantages --num-value-networks 10
+  --num-inputs ${NUM_INPUTS:-8} --rollouts-per-input 4 --num-test-inputs ${NUM_TEST:-100}"
+case $algo in
+    trpo) specific="--trpo-max-kl 0.01" ;;
+    ppo) specific="--learning-rate 3e-4 --ppo-clip 0.2 --ppo-epochs 10 --ppo-minibatches 32" ;;
+    *) echo "mujoco_figures.sh: algo must be trpo or ppo, got '$algo'" >&2; exit 2 ;;
+esac
+exec python benchmarks/reproduce_paper_scale.py --env "$env" --env-kwargs "${ENV_KWARGS:-{\}}" \
+    --baselines ${BASELINES:-state group multi meta} --seeds 3 --iterations 100000 \
+    --eval-every "${EVAL_EVERY:-20}" --sweep --train-args "$common $specific ${EXTRA:-}" \
+    --root "$root/${algo}_$env" --time-limit "$seconds" --memory-fraction "${MEM_FRACTION:-0.2}" \
+    --json
