@@ -24,7 +24,8 @@ PY
 if [ -n "$missing" ]; then
     echo "device_setup: installing $(echo "$missing" | xargs -n1 basename | cut -d- -f1 | xargs)"
     # shellcheck disable=SC2086
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+        --target /tmp/site \
         $missing || return 1 2>/dev/null || exit 1
 fi
 export PYTHONPATH="/tmp/site:${PYTHONPATH:-}"

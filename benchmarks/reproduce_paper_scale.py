@@ -8,11 +8,13 @@ folder.
         --train-args "--algo trpo --gamma 0.99 --hidden-sizes 128 64" --root runs/walker_trpo
 
 Runs that are not finished when ``--time-limit`` seconds have passed are stopped (their
-last checkpoint stays); calling the script again resumes them from it, so a long comparison
-fits into machines lent for minutes at a time. When every run is done (or at the time
-limit), it writes ``ROOT/summary.json`` (final test reward per baseline and setting, mean and
-standard deviation over seeds, the heuristics, each baseline's gain over ``state``) and one
-learning-curve PNG per setting, and prints the table; ``--json`` prints the summary last.
+last checkpoint stays); calling the script again resumes them from it (with a larger
+``--iterations``, finished runs go on too; the entropy schedule keeps its end value), so a
+long comparison fits into machines lent for minutes at a time. When every run is done (or at
+the time limit), it writes ``ROOT/summary.json`` (final test reward per baseline and setting,
+mean and standard deviation over seeds, the heuristics, each baseline's gain over ``state``,
+and the same at the last test every baseline reached) and one learning-curve PNG per setting,
+and prints the table; ``--json`` prints the summary last.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from idb_jax.runs import load_run  # noqa: E402
 def command(args, baseline: str, run_dir: Path) -> list[str]:
     if (run_dir / "checkpoints").is_dir() and (run_dir / "config.json").is_file():
         return [sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir),
-                "--progress", "lines"]  # fmt: skip
+                "--num-iterations", str(args.iterations), "--progress", "lines"]  # fmt: skip
     cmd = [
         sys.executable, str(ROOT / "train.py"),
         "--env", args.env,
@@ -57,13 +59,14 @@ def command(args, baseline: str, run_dir: Path) -> list[str]:
 
 
 def run_all(args) -> None:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    paths = [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
     if args.memory_fraction:
         env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = str(args.memory_fraction)
     procs = {}
     for baseline in args.baselines:
         run_dir = args.root / baseline
-        if run_dir.is_dir() and _finished(run_dir):
+        if run_dir.is_dir() and _finished(run_dir, args.iterations):
             continue
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         log = open(args.root / f"{baseline}.log", "a")  # noqa: SIM115 (lives as long as the run)
@@ -83,13 +86,13 @@ def run_all(args) -> None:
         print(f"{name}: stopped at the time limit; run again to resume", flush=True)
 
 
-def _finished(run_dir: Path) -> bool:
+def _finished(run_dir: Path, iterations: int) -> bool:
     try:
         run = load_run(run_dir)
     except (FileNotFoundError, ValueError):
         return False
-    iterations = run["evaluations"]["iteration"]
-    return len(iterations) > 0 and iterations[-1] >= run["config"].num_iterations
+    done = run["evaluations"]["iteration"]
+    return len(done) > 0 and done[-1] >= iterations
 
 
 def summarize(args) -> dict:
