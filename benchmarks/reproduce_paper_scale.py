@@ -144,6 +144,7 @@ def summarize(args) -> dict:
             out["heuristics"],
             args.root / f"{args.env}_{tag}.png",
             title=f"{args.env}: test reward on unseen inputs ({name})",
+            zoom_past_first=True,
         )
     (args.root / "summary.json").write_text(json.dumps(out, indent=2) + "\n")
     return out

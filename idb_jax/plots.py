@@ -29,8 +29,13 @@ def learning_curves(
     title: str,
     xlabel: str = "environment steps",
     ylabel: str = "test reward",
+    zoom_past_first: bool = False,
 ) -> Path:
-    """``curves[name] = (x [E], test_return [S, E])``: mean over seeds, shaded +- one std."""
+    """``curves[name] = (x [E], test_return [S, E])``: mean over seeds, shaded +- one std.
+
+    ``zoom_past_first`` fits the y axis to the tests after the first one (and the heuristics),
+    so that an untrained policy's far-off first score does not flatten the curves; the first
+    segment then leaves the plot."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for name, (x, y) in curves.items():
         y = np.atleast_2d(y)
@@ -41,6 +46,12 @@ def learning_curves(
     styles = ["--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1))]
     for i, (name, value) in enumerate(heuristics.items()):
         ax.axhline(value, color="0.35", ls=styles[i % len(styles)], lw=1.0, label=name)
+    later = [np.atleast_2d(y).mean(0)[1:] for _, y in curves.values()]
+    later = np.concatenate([*later, np.asarray(list(heuristics.values()), float)])
+    if zoom_past_first and later.size and np.all(np.isfinite(later)):
+        low, high = later.min(), later.max()
+        pad = 0.08 * max(high - low, 1e-9)
+        ax.set_ylim(low - pad, high + pad)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
