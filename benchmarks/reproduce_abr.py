@@ -12,7 +12,8 @@ baseline's final test QoE with its gain over the state baseline and over robustM
     python benchmarks/reproduce_abr.py --quick --seeds 2   # 200 iterations of 48-chunk videos
     python benchmarks/reproduce_abr.py                      # 10,000 iterations, 490 chunks
 
-The entropy weight decays from 1 to 0.001 over the run's iterations (the paper: over 10,000).
+The entropy weight decays from 1 (``--entropy-start``) to 0.001 over the run's iterations
+(``--entropy-decay-iterations``; the paper: over 10,000).
 """
 
 from __future__ import annotations
@@ -142,6 +143,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--input-source", default="train", choices=("train", "synthetic"), help="training inputs"
     )
+    parser.add_argument(
+        "--entropy-start", type=float, default=1.0, help="entropy weight at the start (paper: 1)"
+    )
+    parser.add_argument(
+        "--entropy-decay-iterations", type=int, default=None,
+        help="iterations of the linear decay to 0.001 (default: the run's own)",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="200 iterations of 48-chunk videos")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")

@@ -21,7 +21,8 @@ def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> Tra
         num_seeds=args.seeds,
         num_iterations=args.iterations,
         eval_every=args.eval_every,
-        entropy_decay_iterations=args.iterations,
+        entropy_start=getattr(args, "entropy_start", 1.0),
+        entropy_decay_iterations=getattr(args, "entropy_decay_iterations", None) or args.iterations,
         num_test_inputs=100,
         eval_mode=getattr(args, "eval_mode", "sample"),
     )
