@@ -120,21 +120,24 @@ def test_early_exit_of_one_episode_stops_at_its_end(toy):
     np.testing.assert_array_equal(np.asarray(traj.obs)[4:], 0.0)
 
 
-def test_training_is_the_same_with_and_without_early_exit():
-    """Plumbing through the trainer (rollouts and evaluation): on an env whose episodes all run
-    their full length the while loop takes every step, so training is the same."""
-    from idb_jax import Trainer, train
+def test_trainer_rollouts_and_tests_are_the_same_with_and_without_early_exit():
+    """Plumbing through the trainer (its rollouts and its test): on an env whose episodes all
+    run their full length the while loop takes every step, so both give the same numbers."""
+    from idb_jax import Trainer
     from tests.conftest import tiny_config
 
-    cfg = tiny_config("load_balance_2", num_iterations=2, eval_every=2)
+    cfg = tiny_config("load_balance_2")
     assert not Trainer(cfg).early_exit  # auto: off for an env whose episodes never end early
-    runs = [train(cfg.replace(early_exit=flag)) for flag in (False, True)]
-    assert Trainer(cfg.replace(early_exit=True)).early_exit
-    for name in ("env_steps", "train_return", "advantage_rms"):
-        np.testing.assert_allclose(runs[0].metrics[name], runs[1].metrics[name], rtol=1e-6)
-    np.testing.assert_allclose(
-        runs[0].evaluations["test_return"], runs[1].evaluations["test_return"], rtol=1e-6
-    )
+    out = []
+    for flag in (False, True):
+        trainer = Trainer(cfg.replace(early_exit=flag))
+        assert trainer.early_exit == flag
+        state = jax.jit(trainer.init)(jax.random.key(0))
+        traj, batch = jax.jit(trainer.collect)(state, jax.random.key(1))
+        tested = jax.jit(trainer.evaluate)(state, trainer.test_inputs())
+        out.append((traj.reward, traj.mask, batch.returns, tested))
+    for a, b in zip(*out, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
 
 
 @pytest.mark.manual
