@@ -46,12 +46,13 @@ def learning_curves(
     styles = ["--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1))]
     for i, (name, value) in enumerate(heuristics.items()):
         ax.axhline(value, color="0.35", ls=styles[i % len(styles)], lw=1.0, label=name)
-    later = [np.atleast_2d(y).mean(0)[1:] for _, y in curves.values()]
-    later = np.concatenate([*later, np.asarray(list(heuristics.values()), float)])
-    if zoom_past_first and later.size and np.all(np.isfinite(later)):
-        low, high = later.min(), later.max()
-        pad = 0.08 * max(high - low, 1e-9)
-        ax.set_ylim(low - pad, high + pad)
+    if zoom_past_first:
+        later = [np.atleast_2d(y).mean(0)[1:] for _, y in curves.values()]
+        later = np.concatenate([*later, np.asarray(list(heuristics.values()), float)])
+        if later.size and np.all(np.isfinite(later)):
+            low, high = later.min(), later.max()
+            pad = 0.08 * max(high - low, 1e-9)
+            ax.set_ylim(low - pad, high + pad)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
