@@ -1,5 +1,12 @@
-"""Shared settings: small shapes, so that JAX compiles stay cheap on a 2-core CI machine."""
+"""Shared settings: small shapes, so that JAX compiles stay cheap on a 2-core CI machine, and one
+persistent compilation cache for the whole session: many tests build the same tiny programs (in
+separate Trainers, xdist workers and subprocesses), and each is compiled once per session."""
 
+import os
+import shutil
+import tempfile
+
+import jax
 import pytest
 
 from idb_jax import TrainConfig
@@ -33,3 +40,27 @@ def tiny_config(env: str = "load_balance_2", **changes) -> TrainConfig:
 @pytest.fixture
 def tiny():
     return tiny_config
+
+
+_CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
+_OWN_CACHE = "IDB_JAX_TEST_CACHE_OWNER"
+
+
+def pytest_configure(config):
+    # The first process (the xdist controller, or the only one) makes the folder; the workers and
+    # any subprocess a test starts inherit the variables and share it. A cache the user set is
+    # used as it is.
+    if _CACHE_VAR not in os.environ:
+        os.environ[_CACHE_VAR] = tempfile.mkdtemp(prefix="idb-jax-test-xla-cache-")
+        os.environ[_OWN_CACHE] = str(os.getpid())
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VAR])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
+
+
+def pytest_unconfigure(config):
+    if os.environ.get(_OWN_CACHE) == str(os.getpid()):
+        shutil.rmtree(os.environ[_CACHE_VAR], ignore_errors=True)

@@ -41,9 +41,16 @@ def test_many_seeds_in_one_program():
     assert len(np.unique(result.metrics["train_return"][:, 0])) == 3  # seeds differ
 
 
-@pytest.mark.parametrize("env", sorted(TINY_ENVS))
-@pytest.mark.parametrize("baseline", ["state", "group", "multi", "meta", "lstm"])
-def test_every_baseline_trains_on_every_discrete_env_without_nan(env, baseline):
+# Every baseline trains on ABR (the richest inputs: a trace and the chunk sizes), and the LSTM,
+# the one baseline that reads the input features, on every discrete env. The other pairs differ
+# only in shapes; test_baselines.py takes gradients of every baseline on every env.
+TRAINING_CASES = [("abr", b) for b in ("state", "group", "multi", "meta", "lstm")] + [
+    (env, "lstm") for env in sorted(TINY_ENVS) if env != "abr"
+]
+
+
+@pytest.mark.parametrize(("env", "baseline"), TRAINING_CASES)
+def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
     result = train(tiny_config(env, baseline=baseline, num_iterations=2, eval_every=2))
     for name, values in result.metrics.items():
         assert np.all(np.isfinite(values)), name
