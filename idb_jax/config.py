@@ -153,10 +153,10 @@ class TrainConfig:
     unroll: int = 1
     """lax.scan unroll of the rollout loop (larger can be faster on CPU)."""
     early_exit: bool | None = None
-    """Stop stepping a batch of rollouts once all its episodes have ended (a ``lax.while_loop``
-    instead of a ``lax.scan``; the valid steps are the same). None: on for envs whose episodes
-    can end early (``env.may_end_early``: the walker), off for the rest. Ignored when
-    ``unroll > 1``."""
+    """Stop stepping a batch of rollouts once all its episodes have ended, checked every 20
+    steps (a ``lax.while_loop`` over chunks of a ``lax.scan``; the valid steps are the same).
+    None: on for envs whose episodes can end early (``env.may_end_early``: the walker), off
+    for the rest."""
 
     def __post_init__(self) -> None:
         validate(self)

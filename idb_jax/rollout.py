@@ -3,15 +3,22 @@
 Input repeatability (paper section 5): every one of the ``k`` rollouts of an input sequence
 replays the same ``z``; they differ only through the policy's and the environment's own
 randomness. The result is ``[n, k, T, ...]``, the shape the group and meta baselines need.
-Episodes that end before ``T`` steps get ``mask = 0`` from then on. With ``early_exit`` the
-loop over steps is a ``lax.while_loop`` that stops once the episode has ended (under vmap: once
-every episode of the batch has), and the masked steps hold zeros; without it, a ``lax.scan``
-runs all ``T`` steps and an ended episode keeps stepping (reward 0). Step ``t`` draws from the
-same key either way, so the valid steps are the same.
+Episodes that end before ``T`` steps get ``mask = 0`` from then on. Without ``early_exit`` a
+``lax.scan`` runs all ``T`` steps and an ended episode keeps stepping (reward 0). With it, the
+whole batch steps in chunks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
+``lax.while_loop``, which stops after the first chunk at whose end every episode of the batch
+has ended; the masked steps hold zeros. Step ``t`` draws from the same key either way, so the
+valid steps are the same.
+
+The while loop runs over the batch, not per episode: a per-episode loop under ``vmap`` has a
+batched condition, and JAX then selects the whole carry, output buffers included, at every
+step (a copy of the batch's trajectories per step). Stepping in chunks also keeps that cost,
+which remains when the batch itself is vmapped (many seeds), to one select per chunk.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -21,6 +28,9 @@ import jax.numpy as jnp
 # policy(key, obs, env_state) -> (action, log_prob of the action under the behaviour policy)
 Policy = Callable[[jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
 
+EXIT_CHECK_EVERY = 20
+"""Default steps between two checks of whether every episode of an early-exit batch ended."""
+
 
 class Trajectory(NamedTuple):
     obs: jax.Array  # [..., T, obs_size], raw (unnormalized) observations
@@ -28,6 +38,64 @@ class Trajectory(NamedTuple):
     log_prob: jax.Array  # [..., T]
     reward: jax.Array  # [..., T], the environment's own reward
     mask: jax.Array  # [..., T] float: 1 where the step was taken before the episode ended
+
+
+def _one_step(env, env_params, policy, carry, step_key):
+    """One step of one episode: (obs, state, done) -> the next, and what the step records."""
+    obs, state, done = carry
+    act_key, env_key = jax.random.split(step_key)
+    action, log_prob = policy(act_key, obs, state)
+    next_obs, state, reward, next_done, _ = env.step(env_key, state, action, env_params)
+    out = Trajectory(obs, action, log_prob, reward, (~done).astype(jnp.float32))
+    return (next_obs, state, next_done), out
+
+
+def _start(env, env_params, inputs, key, num_steps):
+    """Reset one episode; its first observation and state, and the key of each of its steps."""
+    reset_key, key = jax.random.split(key)
+    obs, state = env.reset(reset_key, env_params, inputs)
+    return obs, state, jax.random.split(key, num_steps)
+
+
+def _vmap_leading(f: Callable, ndim: int) -> Callable:
+    for _ in range(ndim):
+        f = jax.vmap(f)
+    return f
+
+
+def _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, check_every):
+    """Step a batch of episodes (leading axes ``batch_ndim``; ``step_keys`` ``[*batch, T]``)
+    in chunks of ``check_every`` steps until every one has ended; ``Trajectory [*batch, T]``."""
+    num_steps = step_keys.shape[batch_ndim]
+    size = max(1, min(check_every, num_steps))
+    num_chunks = -(-num_steps // size)
+    keys = jnp.moveaxis(step_keys, batch_ndim, 0)  # time-major: [T, *batch]
+    pad = num_chunks * size - num_steps  # steps past T: taken, then cut off below
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    keys = keys.reshape(num_chunks, size, *keys.shape[1:])
+    step_all = _vmap_leading(step, batch_ndim)
+    carry = (obs, state, jnp.zeros(step_keys.shape[:batch_ndim], bool))
+    shapes = jax.eval_shape(lambda: step_all(carry, keys[0, 0])[1])
+    buffers = jax.tree.map(lambda s: jnp.zeros((num_chunks, size, *s.shape), s.dtype), shapes)
+
+    def running(loop):
+        c, (_, _, done), _ = loop
+        return (c < num_chunks) & ~jnp.all(done)
+
+    def advance(loop):
+        c, carry, buffers = loop
+        carry, out = jax.lax.scan(step_all, carry, keys[c], unroll=unroll)
+        valid = out.mask.astype(bool)  # [size, *batch]
+
+        def zero_masked(x):
+            return jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim)), x, 0)
+
+        buffers = jax.tree.map(lambda b, o: b.at[c].set(zero_masked(o)), buffers, out)
+        return c + 1, carry, buffers
+
+    _, _, buffers = jax.lax.while_loop(running, advance, (jnp.int32(0), carry, buffers))
+    traj = jax.tree.map(lambda b: b.reshape(-1, *b.shape[2:])[:num_steps], buffers)
+    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, batch_ndim), traj)
 
 
 def rollout(
@@ -39,46 +107,48 @@ def rollout(
     num_steps: int | None = None,
     unroll: int = 1,
     early_exit: bool = False,
+    exit_check_every: int = EXIT_CHECK_EVERY,
 ) -> Trajectory:
     """One episode driven by ``inputs``; ``num_steps`` defaults to the env's episode length.
 
-    ``early_exit`` stops stepping once the episode has ended (see the module's docstring); it
-    pays where episodes often end early (a walker that falls) and costs a little where they
-    never do, since a batched while loop carries its output buffers through every step.
+    ``early_exit`` stops stepping once the episode has ended, checked every
+    ``exit_check_every`` steps (see the module's docstring). For many episodes, use
+    ``rollout_batch`` or ``rollout_inputs``, whose loop stops when all of them have ended.
     """
+    if early_exit:
+        batch = jax.tree.map(lambda x: x[None], inputs)
+        traj = rollout_batch(
+            env, env_params, policy, batch, key[None], num_steps, unroll, True, exit_check_every
+        )
+        return jax.tree.map(lambda x: x[0], traj)
     num_steps = env.episode_length(env_params) if num_steps is None else num_steps
-    reset_key, key = jax.random.split(key)
-    obs, state = env.reset(reset_key, env_params, inputs)
-
-    def body(carry, step_key):
-        obs, state, done = carry
-        act_key, env_key = jax.random.split(step_key)
-        action, log_prob = policy(act_key, obs, state)
-        next_obs, state, reward, next_done, _ = env.step(env_key, state, action, env_params)
-        out = Trajectory(obs, action, log_prob, reward, (~done).astype(jnp.float32))
-        return (next_obs, state, next_done), out
-
-    carry = (obs, state, jnp.bool_(False))
-    keys = jax.random.split(key, num_steps)
-    if not early_exit:
-        _, traj = jax.lax.scan(body, carry, keys, unroll=unroll)
-        return traj
-
-    shapes = jax.eval_shape(lambda: body(carry, keys[0])[1])
-    buffers = jax.tree.map(lambda s: jnp.zeros((num_steps, *s.shape), s.dtype), shapes)
-
-    def running(loop):
-        t, (_, _, done), _ = loop
-        return (t < num_steps) & ~done
-
-    def step(loop):
-        t, carry, buffers = loop
-        carry, out = body(carry, keys[t])
-        buffers = jax.tree.map(lambda b, o: b.at[t].set(o), buffers, out)
-        return t + 1, carry, buffers
-
-    _, _, traj = jax.lax.while_loop(running, step, (jnp.int32(0), carry, buffers))
+    obs, state, keys = _start(env, env_params, inputs, key, num_steps)
+    step = functools.partial(_one_step, env, env_params, policy)
+    _, traj = jax.lax.scan(step, (obs, state, jnp.bool_(False)), keys, unroll=unroll)
     return traj
+
+
+def rollout_batch(
+    env: Any,
+    env_params: Any,
+    policy: Policy,
+    inputs: Any,
+    keys: jax.Array,
+    num_steps: int | None = None,
+    unroll: int = 1,
+    early_exit: bool = False,
+    exit_check_every: int = EXIT_CHECK_EVERY,
+) -> Trajectory:
+    """One episode per row of ``inputs`` (leading axis ``B``), with the matching row of
+    ``keys``; ``Trajectory [B, T, ...]``, each row the ``rollout`` of its input and key."""
+    num_steps = env.episode_length(env_params) if num_steps is None else num_steps
+    if not early_exit:
+        one = functools.partial(rollout, env, env_params, policy, num_steps=num_steps)
+        return jax.vmap(lambda z, k: one(z, k, unroll=unroll))(inputs, keys)
+    start = functools.partial(_start, env, env_params, num_steps=num_steps)
+    obs, state, step_keys = jax.vmap(start)(inputs, keys)
+    step = functools.partial(_one_step, env, env_params, policy)
+    return _steps_until_all_ended(step, obs, state, step_keys, 1, unroll, exit_check_every)
 
 
 def rollout_inputs(
@@ -91,19 +161,26 @@ def rollout_inputs(
     num_steps: int | None = None,
     unroll: int = 1,
     early_exit: bool = False,
+    exit_check_every: int = EXIT_CHECK_EVERY,
 ) -> Trajectory:
     """``k = rollouts_per_input`` rollouts of each of the ``n`` input sequences in ``inputs``.
 
     ``inputs`` has a leading axis ``n``; the result has leading axes ``[n, k]``.
     """
+    num_steps = env.episode_length(env_params) if num_steps is None else num_steps
     n = jax.tree.leaves(inputs)[0].shape[0]
     keys = jax.random.split(key, (n, rollouts_per_input))
+    if not early_exit:
 
-    def one(z, k):
-        return rollout(env, env_params, policy, z, k, num_steps, unroll, early_exit)
+        def one(z, k):
+            return rollout(env, env_params, policy, z, k, num_steps, unroll)
 
-    replay = jax.vmap(one, in_axes=(None, 0))  # the same z for each of the k rollouts
-    return jax.vmap(replay, in_axes=(0, 0))(inputs, keys)
+        replay = jax.vmap(one, in_axes=(None, 0))  # the same z for each of the k rollouts
+        return jax.vmap(replay, in_axes=(0, 0))(inputs, keys)
+    start = functools.partial(_start, env, env_params, num_steps=num_steps)
+    obs, state, step_keys = jax.vmap(jax.vmap(start, in_axes=(None, 0)))(inputs, keys)
+    step = functools.partial(_one_step, env, env_params, policy)
+    return _steps_until_all_ended(step, obs, state, step_keys, 2, unroll, exit_check_every)
 
 
 def episode_returns(traj: Trajectory) -> jax.Array:

@@ -32,7 +32,7 @@ from idb_jax.config import TrainConfig
 from idb_jax.networks import make_policy
 from idb_jax.normalization import Identity, RunningStats
 from idb_jax.returns import discounted_returns, gae
-from idb_jax.rollout import Trajectory, episode_returns, rollout, rollout_inputs
+from idb_jax.rollout import Trajectory, episode_returns, rollout_batch, rollout_inputs
 from idb_jax.sharding import Plan
 
 # Independent streams for training and testing, whatever the seeds: training keys all derive
@@ -67,7 +67,7 @@ class Trainer:
         self.env = envs.make(cfg.env, **cfg.env_kwargs)
         self.env_params = self.env.default_params
         early = self.env.may_end_early if cfg.early_exit is None else cfg.early_exit
-        self.early_exit = bool(early) and cfg.unroll == 1
+        self.early_exit = bool(early)
         self.policy_net, self.dist = make_policy(self.env, self.env_params, cfg.hidden_sizes)
         self.algo = make_algorithm(cfg, self.policy_net, self.dist)
         self.baseline = make_baseline(cfg)
@@ -232,12 +232,11 @@ class Trainer:
         num = jax.tree.leaves(test_inputs)[0].shape[0]
         keys = jax.random.split(jax.random.fold_in(test_key(self.cfg.test_seed), 1), num)
 
-        def run(z, k):
-            return rollout(
-                self.env, self.env_params, policy, z, k, None, self.cfg.unroll, self.early_exit
-            )
-
-        return episode_returns(jax.vmap(run)(test_inputs, keys))
+        traj = rollout_batch(
+            self.env, self.env_params, policy, test_inputs, keys, None, self.cfg.unroll,
+            self.early_exit,
+        )  # fmt: skip
+        return episode_returns(traj)
 
     def evaluate(self, state: TrainState, test_inputs: Any) -> jax.Array:
         policy = self.policy(state.policy_params, state.obs_stats, self.cfg.eval_mode)

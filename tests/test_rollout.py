@@ -4,6 +4,7 @@ input sequence sets."""
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -13,7 +14,7 @@ import pytest
 from flax import struct
 
 from envs.base import InputDrivenEnv, where_done
-from idb_jax.rollout import rollout, rollout_inputs
+from idb_jax.rollout import rollout, rollout_batch, rollout_inputs
 
 T = 12
 
@@ -87,17 +88,23 @@ def random_policy(key, obs, env_state):
 def toy():
     env = EndsWhenToldEnv()
     inputs = jax.vmap(lambda k: env.sample_inputs(k, None))(jax.random.split(jax.random.key(0), 5))
-    run = jax.jit(
-        lambda z, key, early: rollout_inputs(env, None, random_policy, z, key, 3, early_exit=early),
-        static_argnums=2,
-    )
+
+    @functools.partial(jax.jit, static_argnums=(2, 3))
+    def run(z, key, early, every=4):
+        return rollout_inputs(
+            env, None, random_policy, z, key, 3, early_exit=early, exit_check_every=every
+        )
+
     return env, inputs, run
 
 
-def test_early_exit_gives_the_scans_valid_steps(toy):
+# Checks every step, every 4 (T = 12: three whole chunks), every 5 (the last chunk runs past T),
+# and once (one chunk, the whole episode).
+@pytest.mark.parametrize("every", [1, 4, 5, T])
+def test_early_exit_gives_the_scans_valid_steps(toy, every):
     env, inputs, run = toy
     key = jax.random.key(1)
-    full, early = run(inputs, key, False), run(inputs, key, True)
+    full, early = run(inputs, key, False), run(inputs, key, True, every)
     ends = np.asarray(inputs.end)
     assert len(set(ends.tolist())) > 1 and ends.min() < T  # some episodes end early
     mask = np.asarray(full.mask)
@@ -107,6 +114,25 @@ def test_early_exit_gives_the_scans_valid_steps(toy):
         a, b = np.asarray(a), np.asarray(b)
         m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim)).astype(bool)
         np.testing.assert_array_equal(np.where(m, a, 0), b)  # equal valid, zero masked
+
+
+def test_the_loop_stops_once_every_episode_has_ended(toy):
+    """Counted through the policy: with every episode over by step 5 and checks every 2 steps,
+    the loop takes 6 steps, not T."""
+    env, inputs, _ = toy
+    inputs = inputs.replace(end=jnp.array([2, 5, 3, 1, 4], jnp.int32))
+    calls = []
+
+    def counting_policy(key, obs, env_state):
+        jax.debug.callback(lambda: calls.append(1))
+        return random_policy(key, obs, env_state)
+
+    keys = jax.random.split(jax.random.key(3), 5)
+    traj = rollout_batch(env, None, counting_policy, inputs, keys, early_exit=True,
+                         exit_check_every=2)  # fmt: skip
+    jax.effects_barrier()
+    np.testing.assert_array_equal(np.asarray(traj.mask).sum(-1), [2, 5, 3, 1, 4])
+    assert traj.mask.shape == (5, T) and len(calls) == 6
 
 
 def test_early_exit_of_one_episode_stops_at_its_end(toy):
