@@ -14,6 +14,9 @@
 #     ENV_KWARGS='{"episode_length": 30}' NUM_TEST=4 EVAL_EVERY=2 \
 #         bash benchmarks/mujoco_figures.sh ppo 240 /tmp/mujoco_try
 set -euo pipefail
+# A resumed run loads its programs from JAX's persistent compilation cache instead of compiling
+# them again (on the same machine; benchmarks/mjx_throughput_gpu.sh says more).
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
 algo=${1:-trpo}
 seconds=${2:-480}
 root=${3:-runs/mujoco}
