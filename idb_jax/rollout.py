@@ -141,14 +141,10 @@ def rollout_batch(
 ) -> Trajectory:
     """One episode per row of ``inputs`` (leading axis ``B``), with the matching row of
     ``keys``; ``Trajectory [B, T, ...]``, each row the ``rollout`` of its input and key."""
-    num_steps = env.episode_length(env_params) if num_steps is None else num_steps
-    if not early_exit:
-        one = functools.partial(rollout, env, env_params, policy, num_steps=num_steps)
-        return jax.vmap(lambda z, k: one(z, k, unroll=unroll))(inputs, keys)
-    start = functools.partial(_start, env, env_params, num_steps=num_steps)
-    obs, state, step_keys = jax.vmap(start)(inputs, keys)
-    step = functools.partial(_one_step, env, env_params, policy)
-    return _steps_until_all_ended(step, obs, state, step_keys, 1, unroll, exit_check_every)
+    return _rollouts(
+        env, env_params, policy, inputs, keys, jax.vmap, 1, num_steps, unroll, early_exit,
+        exit_check_every,
+    )  # fmt: skip
 
 
 def rollout_inputs(
@@ -167,20 +163,34 @@ def rollout_inputs(
 
     ``inputs`` has a leading axis ``n``; the result has leading axes ``[n, k]``.
     """
-    num_steps = env.episode_length(env_params) if num_steps is None else num_steps
     n = jax.tree.leaves(inputs)[0].shape[0]
     keys = jax.random.split(key, (n, rollouts_per_input))
+
+    def over_inputs_and_rollouts(f):  # the same z for each of the k rollouts of an input
+        return jax.vmap(jax.vmap(f, in_axes=(None, 0)), in_axes=(0, 0))
+
+    return _rollouts(
+        env, env_params, policy, inputs, keys, over_inputs_and_rollouts, 2, num_steps,
+        unroll, early_exit, exit_check_every,
+    )  # fmt: skip
+
+
+def _rollouts(
+    env, env_params, policy, inputs, keys, over_batch, batch_ndim, num_steps, unroll,
+    early_exit, every,
+) -> Trajectory:  # fmt: skip
+    """Episodes for a batch of ``keys`` (``batch_ndim`` leading axes); ``over_batch(f)`` maps a
+    function of one episode's ``(inputs, key)`` over the batch."""
+    num_steps = env.episode_length(env_params) if num_steps is None else num_steps
     if not early_exit:
-
-        def one(z, k):
-            return rollout(env, env_params, policy, z, k, num_steps, unroll)
-
-        replay = jax.vmap(one, in_axes=(None, 0))  # the same z for each of the k rollouts
-        return jax.vmap(replay, in_axes=(0, 0))(inputs, keys)
+        one = functools.partial(
+            rollout, env, env_params, policy, num_steps=num_steps, unroll=unroll
+        )
+        return over_batch(one)(inputs, keys)
     start = functools.partial(_start, env, env_params, num_steps=num_steps)
-    obs, state, step_keys = jax.vmap(jax.vmap(start, in_axes=(None, 0)))(inputs, keys)
+    obs, state, step_keys = over_batch(start)(inputs, keys)
     step = functools.partial(_one_step, env, env_params, policy)
-    return _steps_until_all_ended(step, obs, state, step_keys, 2, unroll, exit_check_every)
+    return _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, every)
 
 
 def episode_returns(traj: Trajectory) -> jax.Array:
