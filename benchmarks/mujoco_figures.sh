@@ -21,16 +21,15 @@ algo=${1:-trpo}
 seconds=${2:-480}
 root=${3:-runs/mujoco}
 env=${ENV:-walker2d_wind}
-common="--algo $algo --gamma 0.99 --gae-lambda 1 --hidden-sizes 128 64 --value-learning-rate 1e-3
-  --entropy-start 0 --entropy-end 0 --normalize-advantages --num-value-networks 10
-  --num-inputs ${NUM_INPUTS:-8} --rollouts-per-input 4 --num-test-inputs ${NUM_TEST:-100}"
 case $algo in
-    trpo) specific="--trpo-max-kl 0.01" ;;
-    ppo) specific="--learning-rate 3e-4 --ppo-clip 0.2 --ppo-epochs 10 --ppo-minibatches 32" ;;
+    trpo | ppo) ;;
     *) echo "mujoco_figures.sh: algo must be trpo or ppo, got '$algo'" >&2; exit 2 ;;
 esac
+# The paper's hyperparameters, from the one place that holds them (reproduce_mujoco.py).
+train_args=$(python benchmarks/reproduce_mujoco.py --algo "$algo" --num-inputs "${NUM_INPUTS:-8}" \
+    --num-test-inputs "${NUM_TEST:-100}" --print-train-args)
 exec python benchmarks/reproduce_paper_scale.py --env "$env" --env-kwargs "${ENV_KWARGS:-{\}}" \
     --baselines ${BASELINES:-state group multi meta} --seeds 3 --iterations 100000 \
-    --eval-every "${EVAL_EVERY:-20}" --sweep --train-args "$common $specific ${EXTRA:-}" \
+    --eval-every "${EVAL_EVERY:-20}" --sweep --train-args "$train_args ${EXTRA:-}" \
     --root "$root/${algo}_$env" --time-limit "$seconds" --memory-fraction "${MEM_FRACTION:-0.2}" \
     --json

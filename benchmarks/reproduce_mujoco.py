@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -78,6 +79,47 @@ SETTINGS = (
     "hidden",
     "unroll",
 )
+
+
+# The TrainConfig fields that --print-train-args gives as train.py flags: everything that
+# mujoco_config decides except what benchmarks/reproduce_paper_scale.py sets per run (env,
+# baseline, seeds, iterations, test interval). benchmarks/mujoco_figures.sh takes its flags from
+# there, so the two entry points share one copy of the paper's settings.
+TRAIN_FLAG_FIELDS = (
+    "algo",
+    "num_inputs",
+    "rollouts_per_input",
+    "gamma",
+    "gae_lambda",
+    "hidden_sizes",
+    "value_learning_rate",
+    "trpo_max_kl",
+    "learning_rate",
+    "ppo_clip",
+    "ppo_epochs",
+    "ppo_minibatches",
+    "entropy_start",
+    "entropy_end",
+    "normalize_advantages",
+    "num_value_networks",
+    "num_test_inputs",
+    "unroll",
+)
+
+
+def train_flags(cfg: TrainConfig, fields: tuple[str, ...] = TRAIN_FLAG_FIELDS) -> list[str]:
+    """``cfg``'s ``fields`` as train.py flags (``--field-name value``; a tuple as several
+    values; a bool as ``--field`` or ``--no-field``)."""
+    flags: list[str] = []
+    for name in fields:
+        value, flag = getattr(cfg, name), "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(flag if value else "--no-" + flag[2:])
+        elif isinstance(value, tuple | list):
+            flags += [flag, *map(str, value)]
+        else:
+            flags += [flag, repr(value) if isinstance(value, float) else str(value)]
+    return flags
 
 
 def mujoco_config(baseline: str, args) -> TrainConfig:
@@ -248,6 +290,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="tiny sizes for a CPU")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
+    parser.add_argument(
+        "--print-train-args",
+        action="store_true",
+        help="print this setup's hyperparameters as train.py flags and exit (what\n"
+        "benchmarks/mujoco_figures.sh passes to its runs)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         for name, value in QUICK.items():
@@ -258,6 +306,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    if args.print_train_args:
+        flags = train_flags(mujoco_config(BASELINES[0], args))
+        print(shlex.join(flags))
+        return {"train_args": flags}
     args.out.mkdir(parents=True, exist_ok=True)
     if args.compilation_cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(args.compilation_cache))

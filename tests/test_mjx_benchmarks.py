@@ -4,12 +4,14 @@ calls, the configurations they build, and (slow) one tiny end-to-end reproductio
 from __future__ import annotations
 
 import json
+import shlex
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import train as train_cli
 from benchmarks import mjx_throughput, reproduce_mujoco
 
 
@@ -108,6 +110,18 @@ def test_mujoco_config_has_the_papers_hyperparameters(algo):
     quick = reproduce_mujoco.parse_args(["--quick", "--env", "arm7dof_tracking"])
     cfg = reproduce_mujoco.mujoco_config("meta", quick)
     assert cfg.env_kwargs == {"episode_length": 30} and cfg.env == "arm7dof_tracking"
+
+
+@pytest.mark.parametrize("algo", ["trpo", "ppo"])
+def test_printed_train_args_give_train_py_the_same_config(algo, capsys):
+    argv = ["--algo", algo, "--num-inputs", "8", "--hidden", "32", "16", "--unroll", "2"]
+    reproduce_mujoco.main([*argv, "--print-train-args"])
+    flags = shlex.split(capsys.readouterr().out)
+    cfg, _ = train_cli.parse([*flags, "--env", "walker2d_wind", "--baseline", "meta"])
+    expected = reproduce_mujoco.mujoco_config("meta", reproduce_mujoco.parse_args(argv))
+    for name in reproduce_mujoco.TRAIN_FLAG_FIELDS:
+        assert getattr(cfg, name) == getattr(expected, name), name
+    assert cfg.normalize_advantages and cfg.hidden_sizes == (32, 16) and cfg.num_inputs == 8
 
 
 def test_earlier_results_are_extended_only_with_the_same_settings(tmp_path):
