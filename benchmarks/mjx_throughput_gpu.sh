@@ -13,7 +13,8 @@
 # their programs from the cache. The flags must match: a different --chunks, say, is another
 # program (the schedules see the iteration count). FLAGS go to every run. WARM_SECONDS (default
 # 300) bounds the first phase; MEM_FRACTION (default 0.18) is each warm process's share of the
-# GPU's memory. OUT gets throughput.json (the ratios), no_early_exit.json and the logs.
+# GPU's memory. OUT gets throughput.json (the ratios), no_early_exit.json and the logs;
+# NO_EARLY_EXIT=0 leaves that last side out (a shorter call, when device time is short).
 set -uo pipefail
 out=${1:?usage: bash benchmarks/mjx_throughput_gpu.sh OUT_DIR [mjx_throughput.py flags]}
 shift
@@ -23,8 +24,8 @@ export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COM
 export PYTHONUNBUFFERED=1
 run=(python benchmarks/mjx_throughput.py)
 no_early_exit=(--baselines state --skip-brax --early-exit off)
-sides=("--baselines state --skip-brax" "--baselines meta --skip-brax" "--skip-ours"
-    "${no_early_exit[*]}")
+sides=("--baselines state --skip-brax" "--baselines meta --skip-brax" "--skip-ours")
+[ "${NO_EARLY_EXIT:-1}" = 0 ] || sides+=("${no_early_exit[*]}")
 
 start=$(date +%s)
 for i in "${!sides[@]}"; do
@@ -37,6 +38,8 @@ echo "mjx_throughput_gpu: compiled every side in $(($(date +%s) - start)) s" \
     "($(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) programs in the cache)"
 
 "${run[@]}" "$@" --out "$out/throughput.json" 2>&1 | tee "$out/throughput.log"
-"${run[@]}" "${no_early_exit[@]}" "$@" --out "$out/no_early_exit.json" 2>&1 |
-    tee "$out/no_early_exit.log"
+if [ "${NO_EARLY_EXIT:-1}" != 0 ]; then
+    "${run[@]}" "${no_early_exit[@]}" "$@" --out "$out/no_early_exit.json" 2>&1 |
+        tee "$out/no_early_exit.log"
+fi
 echo "mjx_throughput_gpu: done in $(($(date +%s) - start)) s"
