@@ -81,38 +81,22 @@ SETTINGS = (
 )
 
 
-# The TrainConfig fields that --print-train-args gives as train.py flags: everything that
-# mujoco_config decides except what benchmarks/reproduce_paper_scale.py sets per run (env,
-# baseline, seeds, iterations, test interval). benchmarks/mujoco_figures.sh takes its flags from
-# there, so the two entry points share one copy of the paper's settings.
-TRAIN_FLAG_FIELDS = (
-    "algo",
-    "num_inputs",
-    "rollouts_per_input",
-    "gamma",
-    "gae_lambda",
-    "hidden_sizes",
-    "value_learning_rate",
-    "trpo_max_kl",
-    "learning_rate",
-    "ppo_clip",
-    "ppo_epochs",
-    "ppo_minibatches",
-    "entropy_start",
-    "entropy_end",
-    "normalize_advantages",
-    "num_value_networks",
-    "num_test_inputs",
-    "unroll",
-)
+# What benchmarks/reproduce_paper_scale.py sets for each run itself; --print-train-args gives
+# every other field that mujoco_config sets away from TrainConfig's defaults as train.py flags.
+# benchmarks/mujoco_figures.sh takes its flags from there, so the two entry points share one
+# copy of the paper's settings.
+PER_RUN_FIELDS = ("env", "env_kwargs", "baseline", "num_seeds", "num_iterations", "eval_every")
 
 
-def train_flags(cfg: TrainConfig, fields: tuple[str, ...] = TRAIN_FLAG_FIELDS) -> list[str]:
-    """``cfg``'s ``fields`` as train.py flags (``--field-name value``; a tuple as several
-    values; a bool as ``--field`` or ``--no-field``)."""
+def train_flags(cfg: TrainConfig) -> list[str]:
+    """The fields of ``cfg`` that differ from ``TrainConfig()``'s, but for ``PER_RUN_FIELDS``,
+    as train.py flags (``--field-name value``; a sequence as several values; a bool as
+    ``--field`` or ``--no-field``)."""
     flags: list[str] = []
-    for name in fields:
-        value, flag = getattr(cfg, name), "--" + name.replace("_", "-")
+    for name, (_, value) in TrainConfig().differences(cfg).items():
+        if name in PER_RUN_FIELDS:
+            continue
+        flag = "--" + name.replace("_", "-")
         if isinstance(value, bool):
             flags.append(flag if value else "--no-" + flag[2:])
         elif isinstance(value, tuple | list):

@@ -119,8 +119,8 @@ def test_printed_train_args_give_train_py_the_same_config(algo, capsys):
     flags = shlex.split(capsys.readouterr().out)
     cfg, _ = train_cli.parse([*flags, "--env", "walker2d_wind", "--baseline", "meta"])
     expected = reproduce_mujoco.mujoco_config("meta", reproduce_mujoco.parse_args(argv))
-    for name in reproduce_mujoco.TRAIN_FLAG_FIELDS:
-        assert getattr(cfg, name) == getattr(expected, name), name
+    differ = set(cfg.differences(expected)) - set(reproduce_mujoco.PER_RUN_FIELDS)
+    assert not differ, differ
     assert cfg.normalize_advantages and cfg.hidden_sizes == (32, 16) and cfg.num_inputs == 8
 
 
