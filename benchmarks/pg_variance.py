@@ -1,18 +1,42 @@
-"""Variance of the policy-gradient estimate under each baseline, at the same policy parameters.
+"""Variance of the policy-gradient estimate under each baseline, on common random numbers.
 
 Figure 2b (left) of the paper, and Theorem 2's measure: the trace of the covariance of the
-gradient estimate ``g = grad_theta mean_t[log pi(a_t | s_t) (G_t - b_t)]`` of one batch (n
-input sequences x k rollouts). For every baseline the policy is the same (same seed, same
-initialization, frozen); the baseline is first fitted for ``--fit-iterations`` iterations on
-batches from that policy (its own update rule: Adam for state/lstm/multi, the MAML meta update
-for meta; group needs none), then ``--batches`` independent batches give
-``tr Cov(g) = E||g||^2 - ||E g||^2``. ``none`` is the estimate without a baseline.
+estimate ``g = grad_theta mean_t[log pi(a_t | s_t) (G_t - b_t)]`` of one batch of n input
+sequences x k rollouts.
+
+Every baseline sees the same data. One policy (same seed, same initialization) collects one
+stream of batches; every baseline is fitted on that stream, each with its own update rule
+(Adam for state, lstm and multi, the MAML meta update for meta; group and none need none).
+At each checkpoint the same ``--batches`` measured batches (same inputs, same rollouts, same
+policy) go through every baseline, so baseline X's estimate ``g_b^X`` of batch ``b`` differs
+from the state baseline's ``g_b^state`` only by the baseline. The inputs of both streams are
+drawn from the N = ``num_value_networks`` sequences fixed before training, since ``multi``
+has a value network only for those (``--inputs fresh`` draws new ones and leaves ``multi``
+out).
+
+Two statistics per baseline and checkpoint:
+
+* the trace of the covariance, ``mean_b ||g_b - mean g||^2`` (times B / (B - 1));
+* the median over batches of the per-batch ratio ``||g_b^state - mean g^state||^2 /
+  ||g_b^X - mean g^X||^2`` (how many times smaller the deviation of X's estimate is on the
+  same batch), with a bootstrap 95 % interval over batches. Pareto(1.5) job sizes have
+  infinite variance, so the trace is dominated by a few batches; the median is not.
+
+With ``--train`` the policy also learns (the trainer's update with the ``--driver``
+baseline, default ``state``) and the checkpoints are points along that training run, as in
+figure 2b; without it the policy and the observation statistics stay frozen and the
+checkpoints show how far each baseline gets with more fitting. Each checkpoint also reports,
+per baseline, the explained variance of the return-to-go on the measured batches: in total,
+of its input-driven part (between inputs, ``idb_jax.baselines.base.input_explained_variance``)
+and of the differences between rollouts of one input (within).
 
 On ``grid_world_1d`` the script also prints appendix A's closed form for its scalar policy
 (theta = 0) next to a Monte Carlo estimate (``envs.grid_world.pg_variance``).
 
-    python benchmarks/pg_variance.py                 # load_balance_2 and grid_world_1d
-    python benchmarks/pg_variance.py --quick --json  # last line: {env: {baseline: variance}}
+    python benchmarks/pg_variance.py                          # load_balance_2 and grid_world_1d
+    python benchmarks/pg_variance.py --envs load_balance_2 --train --checkpoints 10 \\
+        --fit-iterations 2000 --plot variance.png             # along training (figure 2b)
+    python benchmarks/pg_variance.py --quick --json           # last line: {env: {baseline: var}}
 """
 
 from __future__ import annotations
@@ -22,9 +46,11 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -33,59 +59,218 @@ if str(REPO_ROOT) not in sys.path:
 
 from envs import grid_world  # noqa: E402
 from idb_jax import TrainConfig, Trainer  # noqa: E402
-from idb_jax.baselines.base import masked_mean  # noqa: E402
-from idb_jax.trainer import train_key  # noqa: E402
+from idb_jax.baselines import make_baseline  # noqa: E402
+from idb_jax.baselines.base import (  # noqa: E402
+    explained_variance,
+    input_explained_variance,
+    masked_mean,
+    within_input_explained_variance,
+)
+from idb_jax.trainer import TrainState, train_key  # noqa: E402
 
 BASELINES = ("none", "state", "group", "multi", "meta", "lstm")
+MEASURE_STREAM = 7  # measured batches: fold_in(key(seed), MEASURE_STREAM), apart from training
 
 
-def gradient_variance(
-    cfg: TrainConfig, baseline_name: str, fit_iterations: int, batches: int
-) -> dict:
-    """``cfg.baseline`` is fitted; ``baseline_name="none"`` then ignores it in the estimate."""
-    trainer = Trainer(cfg)
-    baseline = trainer.baseline
+class ProbeState(NamedTuple):
+    train: TrainState  # the policy, its statistics and the driver's baseline
+    pool: Any  # the N fixed input sequences (multi's)
+    baselines: dict[str, Any]  # every fitted baseline's own state
 
-    def fit(state, _):
-        key, k = jax.random.split(state.key)
-        traj, batch = trainer.collect(state, k)
-        _, base_state, metrics = baseline.values_and_update(state.baseline_state, batch)
-        stats = state.obs_stats.update(traj.obs, traj.mask)
-        return state.replace(baseline_state=base_state, obs_stats=stats, key=key), metrics.get(
-            "value_loss", jnp.zeros(())
+
+class Probe:
+    """Every baseline fitted side by side on the batches of one policy, and measured on common
+    batches. ``cfg`` sets the env, the sizes and every baseline's hyperparameters; its
+    ``baseline`` field is ignored.
+
+    Each baseline fits where it would in training: ``multi`` on batches drawn from the N fixed
+    inputs (the pool), every other one on batches of fresh inputs; both streams use the same
+    keys, so their rollouts share their random numbers. (Fitting ``state`` on the pool instead
+    lets it memorize 10 input sequences through the job sizes it observes, which no real
+    training run allows.) Measured batches come in two sets with the same keys: drawn from the
+    pool, which every baseline can be measured on, and fresh, which all but ``multi`` can.
+    """
+
+    def __init__(self, cfg: TrainConfig, baselines: list[str], driver: str = "state"):
+        self.names = list(baselines)
+        self.driver = Trainer(cfg.replace(baseline=driver))
+        self.members = {
+            b: make_baseline(cfg.replace(baseline=b)) for b in self.names if b != "none"
+        }
+        self.pool_size = cfg.num_value_networks
+        self.driver_on_pool = driver == "multi"
+
+    def init(self, key: jax.Array) -> ProbeState:
+        k_driver, k_pool, k_base = jax.random.split(key, 3)
+        state = self.driver.init(k_driver)
+        pool = self.driver._sample_inputs(k_pool, self.pool_size)
+        if self.driver_on_pool:  # its own pool; the probe's (the shadow multi's) is apart
+            pool = state.input_pool
+        spec = self.driver.spec
+        bases = {
+            name: m.init(jax.random.fold_in(k_base, i), spec)
+            for i, (name, m) in enumerate(self.members.items())
+        }
+        return ProbeState(state, pool, bases)
+
+    def collect(self, ps: ProbeState, key: jax.Array, on_pool: bool):
+        state = ps.train.replace(input_pool=ps.pool if on_pool else None)
+        return self.driver.collect(state, key)
+
+    def fit(self, ps: ProbeState, train_policy: bool) -> ProbeState:
+        """One iteration: collect the two streams' batches, update every baseline on its own,
+        and, when training, the policy (with the driver's baseline, on the driver's stream)
+        and the observation statistics."""
+        key, k_collect = jax.random.split(ps.train.key)
+        streams = {on_pool: self.collect(ps, k_collect, on_pool) for on_pool in (False, True)}
+        bases = {}
+        for name, member in self.members.items():
+            _, batch = streams[name == "multi"]
+            _, bases[name], _ = member.values_and_update(ps.baselines[name], batch)
+        train = ps.train
+        if train_policy:
+            traj, batch = streams[self.driver_on_pool]
+            train = self.driver.learn(ps.train.replace(input_pool=None), traj, batch)[0]
+            train = train.replace(input_pool=ps.train.input_pool)
+        return ProbeState(train.replace(key=key), ps.pool, bases)
+
+    def measure(
+        self, ps: ProbeState, key: jax.Array, batches: int, on_pool: bool
+    ) -> dict[str, jax.Array]:
+        """Per measured batch and baseline: the squared deviation of the gradient estimate from
+        its mean over the batches, and the explained variances; ``[batches, baselines]``
+        (``multi`` is left out of fresh batches: NaN)."""
+        trainer = self.driver
+
+        def one(k):
+            traj, batch = self.collect(ps, k, on_pool)
+            grads, stats = [], []
+            for name in self.names:
+                if name == "none":
+                    values = jnp.zeros_like(batch.returns)
+                elif name == "multi" and not on_pool:
+                    values = jnp.full_like(batch.returns, jnp.nan)
+                else:
+                    values = self.members[name].values(ps.baselines[name], batch)
+                values = jax.lax.stop_gradient(values)
+                advantage = (batch.returns - values) * batch.mask
+
+                def surrogate(params, advantage=advantage):
+                    out = trainer.policy_net.apply(params, batch.obs)
+                    log_prob = trainer.dist.log_prob(out, traj.action)
+                    return masked_mean(log_prob * advantage, batch.mask)
+
+                grads.append(ravel_pytree(jax.grad(surrogate)(ps.train.policy_params))[0])
+                args = (batch.returns, values, batch.mask)
+                stats.append(
+                    jnp.stack(
+                        [
+                            explained_variance(*args),
+                            input_explained_variance(*args),
+                            within_input_explained_variance(*args),
+                        ]
+                    )
+                )
+            spread = masked_mean(
+                (batch.returns - masked_mean(batch.returns, batch.mask)) ** 2, batch.mask
+            )
+            return jnp.stack(grads), jnp.stack(stats), spread
+
+        grads, stats, spread = jax.lax.map(one, jax.random.split(key, batches))
+        mean = jnp.mean(grads, axis=0)  # [baselines, P]
+        deviation = jnp.sum((grads - mean) ** 2, axis=-1) * batches / (batches - 1)
+        return {
+            "deviation": deviation,  # [B, baselines]
+            "mean_sq": jnp.sum(mean**2, axis=-1),  # [baselines]
+            "explained_variance": stats[..., 0],
+            "input_explained_variance": stats[..., 1],
+            "within_input_explained_variance": stats[..., 2],
+            "return_variance": spread,  # [B]
+        }
+
+
+def run_probe(
+    probe: Probe,
+    seeds: list[int],
+    checkpoints: int,
+    fit_iterations: int,
+    batches: int,
+    train_policy: bool,
+) -> dict[str, np.ndarray]:
+    """Fit (and train) ``fit_iterations`` iterations, measuring at ``checkpoints`` evenly
+    spaced points; every seed in one vmapped program. Arrays ``[seeds, checkpoints, ...]``."""
+    if fit_iterations % checkpoints:
+        raise ValueError(
+            f"--fit-iterations {fit_iterations} must be a multiple of --checkpoints {checkpoints}"
         )
+    every = fit_iterations // checkpoints
 
-    def gradient(state, key):
-        traj, batch = trainer.collect(state, key)
-        if baseline_name == "none":
-            values = jnp.zeros_like(batch.returns)
-        else:
-            values = baseline.values(state.baseline_state, batch)
-        advantage = (batch.returns - values) * batch.mask
+    def one_seed(seed_key, measure_key):
+        def segment(ps, c):
+            ps, _ = jax.lax.scan(
+                lambda s, _: (probe.fit(s, train_policy), None), ps, None, length=every
+            )
+            key = jax.random.fold_in(measure_key, c)
+            return ps, {
+                "pool": probe.measure(ps, key, batches, on_pool=True),
+                "fresh": probe.measure(ps, key, batches, on_pool=False),
+            }
 
-        def surrogate(params):
-            out = trainer.policy_net.apply(params, batch.obs)
-            log_prob = trainer.dist.log_prob(out, traj.action)
-            return masked_mean(log_prob * advantage, batch.mask)
+        _, out = jax.lax.scan(segment, probe.init(seed_key), jnp.arange(checkpoints))
+        return out
 
-        return ravel_pytree(jax.grad(surrogate)(state.policy_params))[0]
+    keys = jnp.stack([train_key(s) for s in seeds])
+    measure_keys = jnp.stack([jax.random.fold_in(jax.random.key(s), MEASURE_STREAM) for s in seeds])
+    out = jax.jit(jax.vmap(one_seed))(keys, measure_keys)
+    return jax.tree.map(np.asarray, jax.device_get(out))
 
-    @jax.jit
-    def run(key):
-        state = trainer.init(key)
-        state, losses = jax.lax.scan(fit, state, None, length=fit_iterations)
-        grads = jax.lax.map(lambda k: gradient(state, k), jax.random.split(state.key, batches))
-        mean = jnp.mean(grads, axis=0)
-        variance = jnp.mean(jnp.sum((grads - mean) ** 2, axis=1)) * batches / (batches - 1)
-        return variance, jnp.sum(mean**2), losses[-10:].mean()
 
-    t0 = time.perf_counter()
-    variance, mean_sq, value_loss = jax.device_get(run(train_key(cfg.seed)))
+# --- statistics on the host -------------------------------------------------------------------
+def bootstrap_interval(
+    stat, samples: np.ndarray, rng: np.random.Generator, resamples: int = 2000
+) -> tuple[float, float]:
+    """95 % percentile interval of ``stat`` over resamples of the rows of ``samples``."""
+    index = rng.integers(0, samples.shape[0], (resamples, samples.shape[0]))
+    values = np.array([stat(samples[i]) for i in index])
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+
+
+def summarize(out: dict[str, np.ndarray], names: list[str], checkpoint: int) -> dict[str, Any]:
+    """The statistics of one checkpoint of one measured set, batches of every seed pooled
+    (paired by batch); baselines measured as NaN (multi on fresh inputs) are left out."""
+    rng = np.random.default_rng(0)
+    dev = out["deviation"][:, checkpoint].reshape(-1, len(names))  # [seeds * B, baselines]
+    rows = {}
+    ref = names.index("state") if "state" in names else None
+    for j, name in enumerate(names):
+        if np.all(np.isnan(dev[:, j])):
+            continue
+        row = {
+            "variance": float(np.mean(dev[:, j])),
+            "median_deviation": float(np.median(dev[:, j])),
+        }
+        for stat in (
+            "explained_variance",
+            "input_explained_variance",
+            "within_input_explained_variance",
+        ):
+            if name != "none":
+                row[stat] = float(np.median(out[stat][:, checkpoint].reshape(-1, len(names))[:, j]))
+        if ref is not None and name != "state":
+            pair = dev[:, [ref, j]]
+            ratio = lambda p: float(np.median(p[:, 0] / np.maximum(p[:, 1], 1e-30)))
+            trace = lambda p: float(np.mean(p[:, 0]) / max(np.mean(p[:, 1]), 1e-30))
+            row["median_ratio_to_state"] = ratio(pair)
+            row["median_ratio_interval"] = bootstrap_interval(ratio, pair, rng)
+            row["trace_ratio_to_state"] = trace(pair)
+            row["trace_ratio_interval"] = bootstrap_interval(trace, pair, rng)
+        rows[name] = row
+    spread = out["return_variance"][:, checkpoint].reshape(-1)
     return {
-        "variance": float(variance),
-        "squared_norm_of_mean": float(mean_sq),
-        "final_value_loss": float(value_loss),
-        "seconds": time.perf_counter() - t0,
+        "baselines": rows,
+        "return_variance_percentiles": {
+            p: float(np.percentile(spread, p)) for p in (0, 5, 50, 95, 100)
+        },
     }
 
 
@@ -98,6 +283,37 @@ def appendix_a(horizon: int, gamma: float, episodes: int) -> dict:
     }
 
 
+def print_table(env: str, summary: dict, iteration: int, header: str) -> None:
+    print(f"{env}, {header}, after {iteration} iterations:")
+    print(
+        f"  {'':6} {'tr Cov':>10} {'median ratio':>13} {'95 % interval':>17} "
+        f"{'trace ratio':>12} {'EV':>6} {'input EV':>9} {'within EV':>10}"
+    )
+    for name, r in summary["baselines"].items():
+        med = r.get("median_ratio_to_state")
+        lo, hi = r.get("median_ratio_interval", (None, None))
+        cells = [
+            f"{r['variance']:10.4g}",
+            f"{med:12.1f}x" if med is not None else f"{'':13}",
+            f"[{lo:6.1f}, {hi:6.1f}]" if lo is not None else f"{'':16}",
+            f"{r['trace_ratio_to_state']:11.1f}x" if med is not None else f"{'':12}",
+        ]
+        cells += [
+            f"{r[s]:{w}.2f}" if s in r else f"{'':{w}}"
+            for s, w in (
+                ("explained_variance", 6),
+                ("input_explained_variance", 9),
+                ("within_input_explained_variance", 10),
+            )
+        ]
+        print(f"  {name:6} " + " ".join(cells))
+    p = summary["return_variance_percentiles"]
+    print(
+        f"  per-batch return variance: median {p[50]:.3g}, 5-95 % [{p[5]:.3g}, {p[95]:.3g}], "
+        f"max {p[100]:.3g}"
+    )
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter
@@ -105,59 +321,93 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--envs", nargs="+", default=["load_balance_2", "grid_world_1d"])
     parser.add_argument("--baselines", nargs="+", default=list(BASELINES), choices=BASELINES)
     parser.add_argument("--fit-iterations", type=int, default=500)
-    parser.add_argument("--batches", type=int, default=200)
+    parser.add_argument("--checkpoints", type=int, default=1, help="measurements along the fit")
+    parser.add_argument("--batches", type=int, default=200, help="measured batches per checkpoint")
     parser.add_argument("--num-inputs", type=int, default=4)
     parser.add_argument("--rollouts-per-input", type=int, default=4)
     parser.add_argument("--num-jobs", type=int, default=None, help="load_balance episode length")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--train", action="store_true", help="the policy learns (figure 2b)")
+    parser.add_argument(
+        "--driver",
+        default="state",
+        choices=BASELINES[1:],
+        help="the baseline the policy trains with under --train",
+    )
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="FIELD=JSON",
+        help="TrainConfig overrides for every baseline, e.g. inner_steps=10",
+    )
     parser.add_argument("--quick", action="store_true", help="short episodes, few batches")
+    parser.add_argument("--plot", type=Path, default=None, help="variance along the checkpoints")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     args = parser.parse_args(argv)
     if args.quick:
-        args.fit_iterations, args.batches = min(args.fit_iterations, 100), min(args.batches, 50)
+        args.fit_iterations = min(args.fit_iterations, 100)
+        args.batches = min(args.batches, 50)
         args.num_jobs = args.num_jobs or 100
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        overrides[name] = json.loads(value)
 
     results, details = {}, {}
     for env in args.envs:
         env_kwargs = (
             {"num_jobs": args.num_jobs} if env.startswith("load_balance") and args.num_jobs else {}
         )
-        results[env], details[env] = {}, {}
-        for baseline in args.baselines:
-            cfg = TrainConfig(
-                env=env,
-                env_kwargs=env_kwargs,
-                baseline="state" if baseline == "none" else baseline,
-                seed=args.seed,
-                num_inputs=args.num_inputs,
-                rollouts_per_input=args.rollouts_per_input,
-            )
-            r = gradient_variance(cfg, baseline, args.fit_iterations, args.batches)
-            results[env][baseline] = r["variance"]
-            details[env][baseline] = r
-            print(
-                f"  {env} {baseline}: {r['variance']:.4g} ({r['seconds']:.0f} s)", file=sys.stderr
-            )
-        if env == "grid_world_1d":
-            details[env]["appendix_a"] = appendix_a(12, 0.9, 20_000)
-
-    for env, rows in results.items():
-        ref = rows.get("state")
-        print(
-            f"{env}: trace of Cov(policy gradient) over {args.batches} batches "
-            f"of {args.num_inputs} x {args.rollouts_per_input} rollouts"
+        cfg = TrainConfig(
+            env=env,
+            env_kwargs=env_kwargs,
+            num_inputs=args.num_inputs,
+            rollouts_per_input=args.rollouts_per_input,
+            **overrides,
         )
-        for name, v in rows.items():
-            ratio = f"{ref / v:8.1f}x lower than state" if ref and name != "state" else ""
-            print(f"  {name:6} {v:12.4g}  {ratio}")
-        if "appendix_a" in details[env]:
-            a = details[env]["appendix_a"]
+        probe = Probe(cfg, args.baselines, args.driver)
+        t0 = time.perf_counter()
+        out = run_probe(
+            probe, args.seeds, args.checkpoints, args.fit_iterations, args.batches, args.train
+        )
+        seconds = time.perf_counter() - t0
+        every = args.fit_iterations // args.checkpoints
+        iterations = [every * (c + 1) for c in range(args.checkpoints)]
+        summaries = {
+            where: [summarize(out[where], args.baselines, c) for c in range(args.checkpoints)]
+            for where in ("pool", "fresh")
+        }
+        policy = f"policy training with {args.driver}" if args.train else "frozen policy"
+        for where, label in (("pool", "inputs from the N fixed ones"), ("fresh", "fresh inputs")):
+            header = (
+                f"{len(args.seeds)} seed(s) x {args.batches} common batches of "
+                f"{args.num_inputs} x {args.rollouts_per_input} rollouts, {label}, {policy}"
+            )
+            print_table(env, summaries[where][-1], iterations[-1], header)
+        print(f"  ({seconds:.0f} s)", file=sys.stderr)
+        results[env] = {n: r["variance"] for n, r in summaries["pool"][-1]["baselines"].items()}
+        details[env] = {
+            "iterations": iterations,
+            "checkpoints": summaries,
+            "seeds": args.seeds,
+            "train": args.train,
+            "driver": args.driver if args.train else None,
+            "overrides": overrides,
+            "seconds": seconds,
+        }
+        if env == "grid_world_1d":
+            a = details[env]["appendix_a"] = appendix_a(12, 0.9, 20_000)
             print("  appendix A, scalar policy at theta = 0, horizon 12, gamma 0.9:")
             for k in ("state", "input"):
                 print(
                     f"    {k:6} closed form {a['closed_form'][k]:.4f}  Monte Carlo "
                     f"{a['monte_carlo'][k]:.4f}"
                 )
+    if args.plot is not None:
+        from idb_jax import plots
+
+        print(f"wrote {plots.pg_variance_curves(details, args.plot)}")
     if args.json:
         print(json.dumps({"details": details}))
         print(json.dumps(results))

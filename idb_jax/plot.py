@@ -5,7 +5,10 @@
 - several runs of one environment: one figure comparing them (e.g. one run per baseline);
 - ``load_balance_2`` runs: the policy heatmap of figure 2c, from the last checkpoint;
 - ``abr`` runs: a timeline of bitrate, buffer and bandwidth on the first test trace;
-- ``--pg-variance FILE``: bars of ``benchmarks/pg_variance.py --json`` output.
+- every run whose baseline logs them: the explained variance of the return-to-go over the
+  iterations (``RUN/plots/explained_variance.png``; in comparisons, one figure per env);
+- ``--pg-variance FILE``: ``benchmarks/pg_variance.py --json`` output, as bars of the last
+  checkpoint and as curves along the checkpoints.
 """
 
 from __future__ import annotations
@@ -49,6 +52,31 @@ def plot_run(path: str | Path) -> Path:
     )
 
 
+def _explained(runs: list[tuple[str, dict[str, Any]]]) -> dict[str, dict[str, tuple]]:
+    """``{quantity: {label: (iteration, values)}}`` of the runs that logged it."""
+    out: dict[str, dict[str, tuple]] = {}
+    for label, run in runs:
+        m = run["metrics"]
+        for quantity in plots.EXPLAINED:
+            if quantity in m and "setting" not in m:
+                out.setdefault(quantity, {})[label] = (m["iteration"], m[quantity])
+    return out
+
+
+def plot_explained_variance(path: str | Path) -> Path | None:
+    """``RUN/plots/explained_variance.png``, or None when the run logged none."""
+    run = load_run(path)
+    cfg = run["config"]
+    curves = _explained([(cfg.baseline, run)])
+    if not curves:
+        return None
+    return plots.explained_variance_curves(
+        curves,
+        Path(path) / "plots" / "explained_variance.png",
+        title=f"{cfg.env}: {cfg.algo} + {cfg.baseline}",
+    )
+
+
 def compare_runs(paths: list[Path], out: Path) -> list[Path]:
     """One learning-curve figure per group of comparable runs: the same environment, with the
     same parameters, tested on the same inputs (so the heuristics' lines hold for all)."""
@@ -75,6 +103,13 @@ def compare_runs(paths: list[Path], out: Path) -> list[Path]:
                 curves, group[0]["heuristics"], out / f"{env}_learning_curves.png", title=title
             )
         )
+        explained = _explained([(_label(run, group), run) for run in group])
+        if explained:
+            written.append(
+                plots.explained_variance_curves(
+                    explained, out / f"{env}_explained_variance.png", title=title
+                )
+            )
     return written
 
 
@@ -176,6 +211,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     written = []
     for run in args.runs:
         written.append(plot_run(run))
+        explained = plot_explained_variance(run)
+        if explained is not None:
+            written.append(explained)
         env = load_run(run)["config"].env
         if (run / "checkpoints").is_dir():
             if env == "load_balance_2":
@@ -189,6 +227,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     if args.pg_variance is not None:
         lines = args.pg_variance.read_text().strip().splitlines()
         written.append(plots.pg_variance_bars(json.loads(lines[-1]), out / "pg_variance.png"))
+        details = json.loads(lines[-2])["details"] if len(lines) > 1 else {}
+        if details and all("checkpoints" in d for d in details.values()):
+            written.append(plots.pg_variance_curves(details, out / "pg_variance_curves.png"))
     for path in written:
         print(path)
     return written

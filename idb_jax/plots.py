@@ -99,6 +99,85 @@ def pg_variance_bars(results: Mapping[str, Mapping[str, float]], path: str | Pat
     return _save(fig, path)
 
 
+EXPLAINED = {
+    "explained_variance": "in total",
+    "input_explained_variance": "of the input-driven part",
+    "within_input_explained_variance": "within one input",
+}
+
+
+def smoothed(y: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average (shorter at the start), so each point uses only the past."""
+    y = np.asarray(y, float)
+    window = max(1, min(window, y.size))
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    n = np.minimum(np.arange(1, y.size + 1), window)
+    return (c[1:] - c[np.maximum(np.arange(1, y.size + 1) - window, 0)]) / n
+
+
+def explained_variance_curves(
+    curves: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]],
+    path: str | Path,
+    title: str,
+    window: int = 50,
+) -> Path:
+    """How well each baseline predicts the return-to-go during training: one panel per
+    quantity of ``EXPLAINED`` (``curves[quantity][label] = (iteration, values)``), each line
+    a trailing mean over ``window`` iterations, 1 = perfect, 0 = no better than the batch
+    mean."""
+    panels = [q for q in EXPLAINED if q in curves]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, quantity in zip(axes[0], panels, strict=True):
+        for label, (x, y) in curves[quantity].items():
+            ax.plot(x, smoothed(y, window), color=COLORS.get(label), lw=1.4, label=label)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        ax.set_ylim(-0.5, 1.05)
+        ax.set_title(f"explained variance {EXPLAINED[quantity]}", fontsize=9)
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def pg_variance_curves(details: Mapping[str, Mapping], path: str | Path) -> Path:
+    """Policy-gradient variance along the checkpoints of ``benchmarks/pg_variance.py``
+    (figure 2b, left): per env a row for each measured set (inputs from the pool, fresh
+    inputs), the trace of the covariance on a log scale next to the median per-batch ratio
+    to ``state`` with its bootstrap 95 % interval."""
+    rows = [(env, where) for env, d in details.items() for where in d["checkpoints"]]
+    fig, axes = plt.subplots(len(rows), 2, figsize=(9.6, 3.0 * len(rows)), squeeze=False)
+    for (env, where), (left, right) in zip(rows, axes, strict=True):
+        d = details[env]
+        x = np.asarray(d["iterations"])
+        summaries = d["checkpoints"][where]
+        names = list(summaries[-1]["baselines"])
+        for name in names:
+            color = COLORS.get(name, "0.4")
+            trace = [s["baselines"][name]["variance"] for s in summaries]
+            left.plot(x, trace, marker="o", ms=3, color=color, label=name)
+            if name == "state" or "median_ratio_to_state" not in summaries[-1]["baselines"][name]:
+                continue
+            ratio = np.array([s["baselines"][name]["median_ratio_to_state"] for s in summaries])
+            band = np.array([s["baselines"][name]["median_ratio_interval"] for s in summaries])
+            right.plot(x, ratio, marker="o", ms=3, color=color, label=name)
+            right.fill_between(x, band[:, 0], band[:, 1], color=color, alpha=0.15, lw=0)
+        mode = f"training with {d['driver']}" if d.get("train") else "frozen policy"
+        left.set_title(f"{env}, {where} inputs, {mode}", fontsize=9)
+        left.set_ylabel("tr Cov(policy gradient)")
+        left.set_yscale("log")
+        right.set_ylabel("median per-batch ratio to state")
+        right.set_yscale("log")
+        right.axhline(1.0, color="0.5", lw=0.8)
+        for ax in (left, right):
+            ax.set_xlabel("iteration")
+            ax.grid(alpha=0.3)
+        left.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def abr_timeline(
     info: Mapping[str, np.ndarray], bandwidth: tuple[np.ndarray, np.ndarray], path: str | Path
 ) -> Path:

@@ -28,6 +28,11 @@ import envs
 from idb_jax.algos import PolicyBatch, make_algorithm
 from idb_jax.algos.a2c import normalize
 from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
+from idb_jax.baselines.base import (
+    explained_variance,
+    input_explained_variance,
+    within_input_explained_variance,
+)
 from idb_jax.config import TrainConfig
 from idb_jax.networks import make_policy
 from idb_jax.normalization import Identity, RunningStats
@@ -179,9 +184,18 @@ class Trainer:
         return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_base)
 
     def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-        cfg = self.cfg
         key, k_collect = jax.random.split(state.key)
         traj, batch = self.collect(state, k_collect)
+        new_state, metrics = self.learn(state, traj, batch)
+        return new_state.replace(key=key), metrics
+
+    def learn(
+        self, state: TrainState, traj: Trajectory, batch: BaselineBatch
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        """Everything an iteration does with a collected batch: the baseline's values and
+        update, the policy update and the new observation statistics (the key is the
+        caller's)."""
+        cfg = self.cfg
         obs, returns = batch.obs, batch.returns
         values, baseline_state, base_metrics = self.baseline.values_and_update(
             state.baseline_state, batch
@@ -210,12 +224,17 @@ class Trainer:
             baseline_state=baseline_state,
             input_pool=state.input_pool,
             iteration=state.iteration + 1,
-            key=key,
+            key=state.key,
         )
         metrics = {
             "train_return": jnp.mean(episode_returns(traj)),
             "env_steps": jnp.sum(traj.mask),
             "advantage_rms": jnp.sqrt(jnp.sum(advantage**2) / jnp.maximum(jnp.sum(traj.mask), 1.0)),
+            "explained_variance": explained_variance(returns, values, traj.mask),
+            "input_explained_variance": input_explained_variance(returns, values, traj.mask),
+            "within_input_explained_variance": within_input_explained_variance(
+                returns, values, traj.mask
+            ),
             **algo_metrics,
             **base_metrics,
         }
