@@ -2,9 +2,12 @@
 
 Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
 gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
-linearly from 1 to 0.001 over 10,000 iterations; the meta baseline adapts with 5 plain SGD
-steps at 1e-4 and learns at 1e-3. The dataclass is also the command line of ``train.py``
-(tyro): each field's comment is its ``--help``.
+linearly from 1 to 0.001 over 10,000 iterations; the meta baseline adapts with 5 SGD steps and
+learns at 1e-3. Where a default departs from the paper, its field's comment says why: the
+value networks read the step index and fit with Huber's loss; the meta network's per-step
+bias is adapted exactly; the inner learning rate is 1e-2.
+The dataclass is also the command line of ``train.py`` (tyro): each field's comment is its
+``--help``.
 """
 
 from __future__ import annotations
@@ -114,6 +117,18 @@ class TrainConfig:
     # --- baselines ---
     value_learning_rate: float = 1e-3
     """Learning rate of the state, multi and lstm value networks (Adam)."""
+    value_time_frequencies: int = 8
+    """state, multi, meta, lstm: every value network also reads t / T and sin, cos of it at
+    this many frequencies from 1 to T / 2 (0: the observation alone). A return-to-go curve
+    jumps where a large input arrives; a step input lets a network place the jumps."""
+    value_huber_delta: float | None = 1.0
+    """state, multi, meta, lstm: fit value networks with Huber's loss of this width, in scaled
+    return units (None: squared error). Pareto job sizes give rare returns hundreds of times
+    the typical one; under squared error one such batch drags a network's predictions for
+    every similar state (a state baseline fitted that way explains less of the return than
+    its mean does)."""
+    value_epochs: int = 1
+    """state, multi, lstm: Adam steps on each batch."""
     num_value_networks: int = 10
     """multi: N, the number of fixed input sequences and value networks."""
     inner_steps: int = 5
@@ -132,10 +147,20 @@ class TrainConfig:
     first_order: bool = False
     """meta: first-order MAML (no second derivatives) instead of full MAML."""
     inner_sample_steps: int | None = 128
-    """meta: fit the inner loop on this many randomly chosen valid steps per rollout (None: all
-    of them); the outer loss and the baseline values always use every step."""
+    """meta: fit the inner SGD steps on this many randomly chosen valid steps per rollout
+    (None: all of them); the outer loss and the baseline values always use every step."""
+    meta_step_head: bool = True
+    """meta: the meta value network has a per-step bias, which the inner loop fits exactly
+    after its SGD steps (a ridge solve toward a meta-learned profile; see baselines/meta.py).
+    Off: Algorithm 1 with SGD steps alone, which cannot move a per-step profile."""
+    meta_head_strength: float = 0.1
+    """meta: the per-step bias's initial ridge strength, in rollouts' worth of evidence for the
+    meta-learned profile (meta-learned from there)."""
     lstm_size: int = 32
     """lstm: hidden size of the LSTM that reads the future input sequence."""
+    lstm_future_decays: tuple[float, ...] = (0.5, 0.9, 0.98, 0.995)
+    """lstm: also feed the value MLP the discounted means of the input features from t on, at
+    these decays (horizons of about 1 / (1 - decay) steps); empty: the LSTM's state alone."""
 
     # --- evaluation ---
     num_test_inputs: int = 100
@@ -185,8 +210,9 @@ class TrainConfig:
                 f"{', '.join(sorted(names))}"
             )
         values = dict(values)
-        if isinstance(values.get("hidden_sizes"), list):
-            values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        for name in ("hidden_sizes", "lstm_future_decays"):
+            if isinstance(values.get(name), list):
+                values[name] = tuple(values[name])
         return cls(**values)
 
     def save(self, path: str | Path) -> Path:
@@ -339,3 +365,20 @@ def validate(cfg: TrainConfig) -> None:
             f"num_value_networks",
         )
     _check(cfg.lstm_size >= 1, f"lstm_size must be >= 1, got {cfg.lstm_size}")
+    _check(
+        all(0.0 <= d < 1.0 for d in cfg.lstm_future_decays),
+        f"lstm_future_decays must each be in [0, 1), got {cfg.lstm_future_decays}",
+    )
+    _check(
+        cfg.value_time_frequencies >= 0,
+        f"value_time_frequencies must be >= 0, got {cfg.value_time_frequencies}",
+    )
+    _check(
+        cfg.value_huber_delta is None or cfg.value_huber_delta > 0,
+        f"value_huber_delta must be > 0 or None, got {cfg.value_huber_delta}",
+    )
+    _check(
+        cfg.meta_head_strength > 0,
+        f"meta_head_strength must be > 0, got {cfg.meta_head_strength}",
+    )
+    _check(cfg.value_epochs >= 1, f"value_epochs must be >= 1, got {cfg.value_epochs}")

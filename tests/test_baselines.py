@@ -64,6 +64,7 @@ def is_key(x):
 
 
 def first_kernel(params):
+    params = params.get("net", params)  # meta's network, beside its per-step head
     return np.asarray(params["params"]["MLP_0"]["Dense_0"]["kernel"])
 
 
@@ -310,7 +311,11 @@ def test_masked_steps_do_not_enter_the_value_loss_or_the_update(ended, steps, na
     assert_same(np.asarray(values)[valid], np.asarray(values_p)[valid])
     assert not np.array_equal(first_kernel(new.params), first_kernel(state.params))
     if name == "state":
-        loss = jax.jit(lambda b: value_loss(baseline.net, state.params, b.obs, b.returns, b.mask))
+        loss = jax.jit(
+            lambda b: value_loss(
+                baseline.net, state.params, baseline.inputs(b.obs), b.returns, b.mask
+            )
+        )
         assert_same(loss(batch), loss(perturbed))
         np.testing.assert_allclose(loss(batch), metrics["value_loss"], rtol=1e-6)
 
@@ -327,11 +332,17 @@ def test_leave_one_out_mean_matches_a_python_loop():
 
 
 # --- 3. meta: a rollout's baseline never uses that rollout's own rewards --------------------------
-@pytest.mark.parametrize(("first_order", "inner_sample_steps"), [(False, None), (True, 3)])
+@pytest.mark.parametrize(
+    ("first_order", "inner_sample_steps", "step_head"),
+    [(False, None, False), (True, 3, False), (False, 3, True)],
+)
 def test_meta_baseline_of_a_rollout_ignores_its_own_returns_and_later_obs(
-    first_order, inner_sample_steps
+    first_order, inner_sample_steps, step_head
 ):
-    meta = MetaBaseline((16, 8), 1e-2, 0.05, 5, first_order, inner_sample_steps)
+    meta = MetaBaseline(
+        (16, 8), 1e-2, 0.05, 5, first_order, inner_sample_steps,
+        time_frequencies=3 if step_head else 0, step_head=step_head,
+    )  # fmt: skip
     batch = random_batch(8, n=2, k=4, num_steps=6, obs_size=3, feature_size=2)
     state = compiled_init(meta, 9, EnvSpec(3, 2, 6))
     step = both_values(meta)
@@ -370,18 +381,29 @@ def offset_regression(key, n=4, k=4, num_steps=8):
     )
 
 
-def test_meta_adaptation_lowers_the_held_out_value_loss():
-    meta = MetaBaseline((16, 8), 1e-2, 0.05, 5)
-    state = compiled_init(meta, 10, EnvSpec(2, 1, 8))
+def profile_regression(key, n=4, k=4, num_steps=8):
+    """returns = f(obs) + c_i[t]: a random profile over the steps per input sequence (std 3),
+    which the per-step head of the inner loop can fit from the other half, and SGD steps on a
+    network of the observation hardly can."""
+    batch = offset_regression(key, n, k, num_steps)
+    profile = 3.0 * jax.random.normal(jax.random.fold_in(key, 1), (n, 1, num_steps))
+    offset = batch.returns - (jnp.sin(3.0 * batch.obs[..., 0]) + batch.obs[..., 1])
+    return batch._replace(returns=batch.returns - offset + profile)
+
+
+def meta_errors(meta, data, seed):
+    """Held-out squared errors before and after 300 meta updates on ``data(key)`` batches:
+    ``(adapted before, adapted after, unadapted after)``."""
+    state = compiled_init(meta, seed, EnvSpec(2, 1, 8))
 
     def train_step(state, key):
-        _, state, metrics = meta.values_and_update(state, offset_regression(key))
+        _, state, metrics = meta.values_and_update(state, data(key))
         return state, metrics["value_loss"]
 
     def errors(state, key):
-        batch = offset_regression(key)
+        batch = data(key)
         adapted = meta.values(state, batch)  # each half from parameters adapted on the other
-        plain = meta.net.apply(state.params, batch.obs)
+        plain = meta.unadapted(state.params, batch.obs)
         return jnp.mean((adapted - batch.returns) ** 2), jnp.mean((plain - batch.returns) ** 2)
 
     @jax.jit
@@ -396,6 +418,22 @@ def test_meta_adaptation_lowers_the_held_out_value_loss():
         lambda x: float(jnp.mean(x)), run(state)
     )
     assert np.isfinite(losses)
+    return adapted_0, adapted, plain
+
+
+def test_meta_step_head_fits_each_inputs_profile_over_the_steps():
+    with_head = MetaBaseline((16, 8), 1e-2, 0.05, 5, step_head=True)
+    without = MetaBaseline((16, 8), 1e-2, 0.05, 5)
+    _, adapted, plain = meta_errors(with_head, profile_regression, 10)
+    _, adapted_sgd, _ = meta_errors(without, profile_regression, 10)
+    assert plain > 5.0, plain  # no profile common to the inputs: the prior cannot know c_i
+    assert adapted < 0.1 * plain, (adapted, plain)  # the head read it off the other half
+    assert adapted < 0.2 * adapted_sgd, (adapted, adapted_sgd)  # which SGD steps do not
+
+
+def test_meta_adaptation_lowers_the_held_out_value_loss():
+    meta = MetaBaseline((16, 8), 1e-2, 0.05, 5)
+    adapted_0, adapted, plain = meta_errors(meta, offset_regression, 10)
     # the unadapted meta network cannot do better than the offsets' variance (9)
     assert plain > 5.0, plain
     assert adapted < 0.1 * plain, (adapted, plain)
@@ -411,7 +449,7 @@ def test_multi_values_come_from_the_network_of_the_input_index(steps):
     for row, net in enumerate((1, 0)):
         np.testing.assert_allclose(
             v[row],
-            jax.jit(multi.net.apply)(tree_index(state.params, net), batch.obs[row]),
+            jax.jit(multi.apply)(tree_index(state.params, net), batch.obs[row]),
             rtol=1e-6,
         )
     # change network 1 only: row 0 (index 1) moves, row 1 (index 0) does not
@@ -431,7 +469,10 @@ def test_multi_update_touches_only_the_networks_of_the_batch(steps):
     assert_trees_equal(tree_index(new.opt_state, 1), tree_index(state.opt_state, 1))
     # networks 2 and 0 took one Adam step each, on the rollouts of their own input sequence
     cfg = config("multi")
-    single = StateBaseline(cfg.hidden_sizes, cfg.value_learning_rate)
+    single = StateBaseline(
+        cfg.hidden_sizes, cfg.value_learning_rate, cfg.value_time_frequencies, cfg.value_epochs,
+        cfg.value_huber_delta,
+    )  # fmt: skip
     for row, net in enumerate((2, 0)):
         own = ValueState(tree_index(state.params, net), tree_index(state.opt_state, net))
         rows = batch._replace(

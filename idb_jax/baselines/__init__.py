@@ -12,10 +12,21 @@ from idb_jax.baselines.multi import MultiValueBaseline
 from idb_jax.baselines.state import StateBaseline
 
 REGISTRY = {
-    "state": lambda cfg: StateBaseline(cfg.hidden_sizes, cfg.value_learning_rate),
+    "state": lambda cfg: StateBaseline(
+        cfg.hidden_sizes,
+        cfg.value_learning_rate,
+        cfg.value_time_frequencies,
+        cfg.value_epochs,
+        cfg.value_huber_delta,
+    ),
     "group": lambda cfg: GroupBaseline(),
     "multi": lambda cfg: MultiValueBaseline(
-        cfg.hidden_sizes, cfg.value_learning_rate, cfg.num_value_networks
+        cfg.hidden_sizes,
+        cfg.value_learning_rate,
+        cfg.num_value_networks,
+        cfg.value_time_frequencies,
+        cfg.value_epochs,
+        cfg.value_huber_delta,
     ),
     "meta": lambda cfg: MetaBaseline(
         cfg.hidden_sizes,
@@ -25,8 +36,20 @@ REGISTRY = {
         cfg.first_order,
         cfg.inner_sample_steps,
         cfg.inner_max_grad_norm,
+        cfg.value_time_frequencies,
+        cfg.meta_step_head,
+        cfg.value_huber_delta,
+        cfg.meta_head_strength,
     ),
-    "lstm": lambda cfg: LSTMBaseline(cfg.hidden_sizes, cfg.value_learning_rate, cfg.lstm_size),
+    "lstm": lambda cfg: LSTMBaseline(
+        cfg.hidden_sizes,
+        cfg.value_learning_rate,
+        cfg.lstm_size,
+        cfg.lstm_future_decays,
+        cfg.value_time_frequencies,
+        cfg.value_epochs,
+        cfg.value_huber_delta,
+    ),
 }
 
 

@@ -17,6 +17,22 @@ uses that many randomly chosen steps per rollout instead of all of them (the out
 baseline values always use every step). The paper writes ``L_T`` as a sum and adapts at 1e-4;
 we use the mean, whose step size does not depend on how many steps a rollout has, and a
 default inner learning rate of 1e-2 (see ``TrainConfig.inner_learning_rate`` for why).
+
+With ``step_head`` the meta value network has a per-step output bias, ``V(s_t) = f(s_t) +
+c[t]``, and the inner loop adapts the two parts as each is best adapted: ``f`` with the SGD
+steps above (on ``G_t - c[t]``), then ``c`` exactly, as the minimizer of the inner loss plus a
+ridge penalty ``lambda sum_t (c[t] - c_0[t])^2`` that pulls it to the meta-learned profile
+``c_0``:
+
+    c_1[t] = c_0[t] + sum_j (G_jt - c_0[t] - f_1(s_jt)) / (valid rollouts at t + lambda)
+
+over the adapting half. ``c_0`` (the profile common to all inputs) and ``log lambda`` (how
+many rollouts' worth of evidence the profile counts for, from ``head_strength``) are
+meta-learned with the network.
+That per-step part is what varies most from one input sequence to the next (a burst of
+large jobs at step 300 raises every return-to-go before it), and a handful of SGD steps on a
+network of the observation cannot move it: the mean loss gives each step's share of it a
+1/T-sized gradient. The exact solve keeps Theorem 1: ``c_1`` reads only the adapting half.
 """
 
 from __future__ import annotations
@@ -27,12 +43,18 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, masked_mean
-from idb_jax.baselines.state import ValueState, value_loss
+from idb_jax.baselines.base import (
+    Baseline,
+    BaselineBatch,
+    EnvSpec,
+    masked_mean,
+    regression_error,
+)
+from idb_jax.baselines.state import TimedInputs, ValueState
 from idb_jax.networks import ValueNetwork
 
 
-class MetaBaseline(Baseline):
+class MetaBaseline(TimedInputs, Baseline):
     name = "meta"
 
     def __init__(
@@ -44,6 +66,10 @@ class MetaBaseline(Baseline):
         first_order: bool = False,
         inner_sample_steps: int | None = None,
         inner_max_grad_norm: float | None = None,
+        time_frequencies: int = 0,
+        step_head: bool = False,
+        huber_delta: float | None = None,
+        head_strength: float = 0.1,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
         self.optimizer = optax.adam(meta_learning_rate)
@@ -52,22 +78,34 @@ class MetaBaseline(Baseline):
         self.first_order = first_order
         self.inner_sample_steps = inner_sample_steps
         self.inner_max_grad_norm = inner_max_grad_norm
+        self.time_frequencies = time_frequencies
+        self.step_head = step_head
+        self.huber_delta = huber_delta
+        self.head_strength = head_strength
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
-        params = self.net.init(key, jnp.zeros((spec.obs_size,)))
+        params = {"net": self.net.init(key, jnp.zeros((self.input_size(spec),)))}
+        if self.step_head:
+            params["prior"] = jnp.zeros(spec.episode_length)
+            params["log_strength"] = jnp.log(jnp.float32(self.head_strength))
         return ValueState(params, self.optimizer.init(params))
 
-    # --- the inner loop -----------------------------------------------------------------------
-    def inner_loss(self, params, obs, returns, mask):
-        """``L_T[V]`` of Algorithm 1, as a mean over the group's (sampled) valid steps."""
-        sq = (self.net.apply(params, obs) - returns) ** 2
-        return jnp.sum(sq * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+    def unadapted(self, params, obs: jax.Array) -> jax.Array:
+        """The meta value network before any adaptation, ``obs [..., T, D] -> [..., T]``."""
+        v = self.net.apply(params["net"], self.inputs(obs))
+        return v + params["prior"] if self.step_head else v
 
-    def adapt(self, params, obs, returns, mask):
+    # --- the inner loop -----------------------------------------------------------------------
+    def inner_loss(self, net_params, inputs, targets, mask):
+        """``L_T[V]`` of Algorithm 1, as a mean over the group's (sampled) valid steps."""
+        error = regression_error(self.net.apply(net_params, inputs), targets, self.huber_delta)
+        return jnp.sum(error * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+    def adapt(self, net_params, inputs, targets, mask):
         """``inner_steps`` SGD steps on one group of rollouts (Algorithm 1, lines 5 and 7)."""
 
         def sgd(p, _):
-            grads = jax.grad(self.inner_loss)(p, obs, returns, mask)
+            grads = jax.grad(self.inner_loss)(p, inputs, targets, mask)
             if self.inner_max_grad_norm is not None:
                 norm = optax.tree.norm(grads)
                 scale = jnp.minimum(1.0, self.inner_max_grad_norm / (norm + 1e-12))
@@ -76,31 +114,49 @@ class MetaBaseline(Baseline):
                 grads = jax.lax.stop_gradient(grads)
             return jax.tree.map(lambda w, g: w - self.inner_learning_rate * g, p, grads), None
 
-        adapted, _ = jax.lax.scan(sgd, params, None, length=self.inner_steps)
+        adapted, _ = jax.lax.scan(sgd, net_params, None, length=self.inner_steps)
         return adapted
 
-    def _inner_sample(self, key, obs, returns, mask):
-        """What the inner loss fits: every step, or ``inner_sample_steps`` random valid steps
+    def _inner_sample(self, key, inputs, targets, mask):
+        """What the inner SGD fits: every step, or ``inner_sample_steps`` random valid steps
         of each rollout (gathered, so the inner loop's cost shrinks with the sample)."""
         steps = self.inner_sample_steps
         if steps is None or steps >= mask.shape[-1]:
-            return obs, returns, mask
+            return inputs, targets, mask
         scores = jax.random.uniform(key, mask.shape) + mask  # valid steps rank first
         _, index = jax.lax.top_k(scores, steps)  # [k, steps]
         take = lambda x: jnp.take_along_axis(x, index.reshape(index.shape + (1,) * (x.ndim - 2)), 1)
-        return take(obs), take(returns), take(mask)
+        return take(inputs), take(targets), take(mask)
+
+    def _adapted_values(self, params, fit, apply, key):
+        """Adapt on the rollouts ``fit`` (inputs, returns, mask of one group) and give the
+        values of the rollouts ``apply`` (their inputs)."""
+        inputs, returns, mask = fit
+        prior = params["prior"] if self.step_head else 0.0
+        sample = self._inner_sample(key, inputs, returns - prior, mask)
+        adapted = self.adapt(params["net"], *sample)
+        v = self.net.apply(adapted, apply)
+        if not self.step_head:
+            return v
+        resid = (returns - prior - self.net.apply(adapted, inputs)) * mask
+        strength = jnp.exp(params["log_strength"])
+        head = prior + jnp.sum(resid, axis=0) / (jnp.sum(mask, axis=0) + strength)
+        return v + head
 
     def _per_input(self, params, obs, returns, mask, key):
         """Baselines ``[k, T]`` and the meta loss of one input sequence's k rollouts."""
         half = obs.shape[0] // 2
-        fit_obs, fit_returns, fit_mask = self._inner_sample(key, obs, returns, mask)
+        inputs = self.inputs(obs)
         groups = [slice(0, half), slice(half, None)]
         values, loss = [], 0.0
         for fit, apply in ((groups[0], groups[1]), (groups[1], groups[0])):
-            adapted = self.adapt(params, fit_obs[fit], fit_returns[fit], fit_mask[fit])
-            v = self.net.apply(adapted, obs[apply])
+            v = self._adapted_values(
+                params, (inputs[fit], returns[fit], mask[fit]), inputs[apply], key
+            )
             values.append(v)
-            loss = loss + masked_mean((v - returns[apply]) ** 2, mask[apply])
+            loss = loss + masked_mean(
+                regression_error(v, returns[apply], self.huber_delta), mask[apply]
+            )
         # values[0] is for the second half (adapted on the first), values[1] for the first
         return jnp.concatenate([values[1], values[0]], axis=0), loss / 2
 
@@ -119,7 +175,9 @@ class MetaBaseline(Baseline):
             state.params, batch
         )
         updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
-        pre = value_loss(self.net, state.params, batch.obs, batch.returns, batch.mask)
+        pre = masked_mean(
+            (self.unadapted(state.params, batch.obs) - batch.returns) ** 2, batch.mask
+        )
         new = ValueState(optax.apply_updates(state.params, updates), opt_state)
         metrics = {"value_loss": loss, "meta_value_loss_unadapted": pre}
         return jax.lax.stop_gradient(values), new, metrics

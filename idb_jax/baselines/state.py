@@ -1,4 +1,9 @@
-"""``state``: the standard value-network baseline V(s) (paper section 2)."""
+"""``state``: the standard value-network baseline V(s) (paper section 2).
+
+The network reads the normalized observation and, with ``time_frequencies > 0``, features of
+the step index (``features.time_features``); with ``epochs > 1`` it takes that many Adam
+steps on each batch instead of one.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,14 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, masked_mean
+from idb_jax.baselines.base import (
+    Baseline,
+    BaselineBatch,
+    EnvSpec,
+    masked_mean,
+    regression_error,
+)
+from idb_jax.baselines.features import time_features, with_features
 from idb_jax.networks import ValueNetwork
 
 
@@ -19,30 +31,68 @@ class ValueState:
     opt_state: optax.OptState
 
 
-def value_loss(net: ValueNetwork, params, obs, returns, mask) -> jax.Array:
-    """Mean squared error of V against the Monte Carlo return-to-go over the valid steps."""
-    return masked_mean((net.apply(params, obs) - returns) ** 2, mask)
+def value_loss(net: ValueNetwork, params, obs, returns, mask, huber_delta=None) -> jax.Array:
+    """Mean squared (or Huber) error of V against the Monte Carlo return-to-go over the valid
+    steps."""
+    return masked_mean(regression_error(net.apply(params, obs), returns, huber_delta), mask)
 
 
-class StateBaseline(Baseline):
+class TimedInputs:
+    """The inputs of a value network: the observation, plus the step features."""
+
+    time_frequencies: int = 0
+
+    def inputs(self, obs: jax.Array) -> jax.Array:
+        """``obs [..., T, D]`` -> the network's input ``[..., T, D + F]``."""
+        return with_features(obs, time_features(obs.shape[-2], self.time_frequencies))
+
+    def input_size(self, spec: EnvSpec) -> int:
+        return spec.obs_size + time_features(1, self.time_frequencies).shape[-1]
+
+
+def fit_steps(loss_fn, optimizer, params, opt_state, epochs: int):
+    """``epochs`` optimizer steps on one loss; the new params, state and the first loss."""
+
+    def step(carry, _):
+        p, o = carry
+        loss, grads = jax.value_and_grad(loss_fn)(p)
+        updates, o = optimizer.update(grads, o, p)
+        return (optax.apply_updates(p, updates), o), loss
+
+    (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=epochs)
+    return params, opt_state, losses[0]
+
+
+class StateBaseline(TimedInputs, Baseline):
     name = "state"
 
-    def __init__(self, hidden_sizes: Sequence[int], learning_rate: float):
+    def __init__(
+        self,
+        hidden_sizes: Sequence[int],
+        learning_rate: float,
+        time_frequencies: int = 0,
+        epochs: int = 1,
+        huber_delta: float | None = None,
+    ):
         self.net = ValueNetwork(tuple(hidden_sizes))
         self.optimizer = optax.adam(learning_rate)
+        self.time_frequencies = time_frequencies
+        self.epochs = epochs
+        self.huber_delta = huber_delta
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
-        params = self.net.init(key, jnp.zeros((spec.obs_size,)))
+        params = self.net.init(key, jnp.zeros((self.input_size(spec),)))
         return ValueState(params, self.optimizer.init(params))
 
     def values(self, state: ValueState, batch: BaselineBatch) -> jax.Array:
-        return self.net.apply(state.params, batch.obs)
+        return self.net.apply(state.params, self.inputs(batch.obs))
 
     def update(self, state: ValueState, batch: BaselineBatch):
-        loss, grads = jax.value_and_grad(value_loss, argnums=1)(
-            self.net, state.params, batch.obs, batch.returns, batch.mask
+        inputs = self.inputs(batch.obs)
+        loss_fn = lambda p: value_loss(
+            self.net, p, inputs, batch.returns, batch.mask, self.huber_delta
         )
-        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
-        return ValueState(optax.apply_updates(state.params, updates), opt_state), {
-            "value_loss": loss
-        }
+        params, opt_state, loss = fit_steps(
+            loss_fn, self.optimizer, state.params, state.opt_state, self.epochs
+        )
+        return ValueState(params, opt_state), {"value_loss": loss}
