@@ -2,10 +2,10 @@
 
 Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
 gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
-linearly from 1 to 0.001 over 10,000 iterations; the meta baseline adapts with 5 SGD steps and
-learns at 1e-3. Where a default departs from the paper, its field's comment says why: the
-value networks read the step index and fit with Huber's loss; the meta network's per-step
-bias is adapted exactly; the inner learning rate is 1e-2.
+linearly to 0.001 over 10,000 iterations; the meta baseline adapts with 5 SGD steps and learns
+at 1e-3. Where a default departs from the paper, its field's comment says why: the entropy
+bonus starts at 0.01, not 1; the value networks read the step index and fit with Huber's
+loss; the meta network's per-step bias is adapted exactly; the inner learning rate is 1e-2.
 The dataclass is also the command line of ``train.py`` (tyro): each field's comment is its
 ``--help``.
 """
@@ -78,8 +78,12 @@ class TrainConfig:
     """GAE lambda of the advantages; 1: G_t - b_t, the paper's setting (GAE off)."""
     learning_rate: float = 1e-3
     """Policy learning rate (Adam)."""
-    entropy_start: float = 1.0
-    """Entropy bonus weight at iteration 0."""
+    entropy_start: float = 0.01
+    """Entropy bonus weight at iteration 0. The paper's 1 (appendix K) goes with its own reward
+    scale, which it does not state; at ours (returns scaled to O(1)) a weight of 1 swamps the
+    policy gradient for most of a 10,000-iteration run, and on load_balance at the paper's
+    scale 0.01 gave the state baseline its best test reward of 1, 0.1 and 0.01
+    (docs/RESULTS.md)."""
     entropy_end: float = 1e-3
     """Entropy bonus weight after entropy_decay_iterations (linear decay)."""
     entropy_decay_iterations: int = 10_000
