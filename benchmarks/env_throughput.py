@@ -9,7 +9,7 @@ same heuristic in Python for at least ``--reference-seconds``. The ratio is JAX 
 reference steps/s. For deterministic policies the benchmark also checks that the JAX returns
 match the reference's on the same input sequences (the ``max_return_rel_diff`` column).
 
-    python benchmarks/env_throughput.py                       # load_balance, SEPT, 1..16384
+    python benchmarks/env_throughput.py             # load_balance, earliest finish, 1..16384
     python benchmarks/env_throughput.py --env load_balance_2 --policy join_shortest_queue
     python benchmarks/env_throughput.py --quick --json        # small batches, few repeats
     python benchmarks/env_throughput.py --env abr --quick     # ABR, buffer-based, 490 chunks
@@ -116,12 +116,8 @@ def run_abr_reference(env, params, inputs, policy: str, seed: int) -> tuple[floa
 
 
 BENCHES: dict[str, EnvBench] = {
-    "load_balance": EnvBench(
-        heuristics.for_env, run_load_balance_reference, "shortest_expected_processing_time"
-    ),
-    "load_balance_2": EnvBench(
-        heuristics.for_env, run_load_balance_reference, "shortest_expected_processing_time"
-    ),
+    "load_balance": EnvBench(heuristics.for_env, run_load_balance_reference, "earliest_finish"),
+    "load_balance_2": EnvBench(heuristics.for_env, run_load_balance_reference, "earliest_finish"),
     # robust_mpc works too (--policy robust_mpc), but its reference enumerates the 6**5 plans
     # of every chunk in Python: ~15 ms a chunk, ~8 s a 490-chunk episode.
     "abr": EnvBench(abr_policies, run_abr_reference, "buffer_based", length_param="num_chunks"),

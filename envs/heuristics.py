@@ -36,17 +36,21 @@ def least_work_left(key, obs, state, params) -> jax.Array:
     return _argmin_prefer_fast(state.work_left, params.service_rates)
 
 
-def shortest_expected_processing_time(key, obs, state, params) -> jax.Array:
-    """Earliest expected completion of the incoming job: (work left + its size) / rate.
+def earliest_finish(key, obs, state, params) -> jax.Array:
+    """The server that would finish the incoming job first: least (work left + its size) /
+    rate.
 
-    The paper's best heuristic for heterogeneous servers: it weighs each server's backlog by
-    its speed, and counts the job's own service time so that an idle slow server does not
-    beat a fast one that is about to be free.
+    It weighs each server's backlog by its speed and counts the job's own service time, so
+    that an idle slow server does not beat a fast one that is about to be free. (Earlier
+    versions called it shortest_expected_processing_time, SEPT; it is the same rule.)
     """
     size = state.inputs.job_size[state.job]
     return _argmin_prefer_fast(
         (state.work_left + size) / params.service_rates, params.service_rates
     )
+
+
+shortest_expected_processing_time = earliest_finish  # its former name
 
 
 def round_robin(key, obs, state, params) -> jax.Array:
@@ -58,7 +62,7 @@ def uniform_random(key, obs, state, params) -> jax.Array:
 
 
 LOAD_BALANCE: dict[str, Policy] = {
-    "shortest_expected_processing_time": shortest_expected_processing_time,
+    "earliest_finish": earliest_finish,
     "least_work_left": least_work_left,
     "join_shortest_queue": join_shortest_queue,
     "round_robin": round_robin,

@@ -255,8 +255,8 @@ def test_sampled_inputs(which, seed, request):
     assert sum(r["near_ties"] for r in results.values()) <= 2, results
     # A sanity check of the setting: the informed heuristics beat random assignment.
     if which == "lb10":
-        sept = results["shortest_expected_processing_time"]["return"]
-        assert sept > results["uniform_random"]["return"]
+        best = results["earliest_finish"]["return"]
+        assert best > results["uniform_random"]["return"]
 
 
 # --- hand-made edge cases --------------------------------------------------------------------
@@ -341,7 +341,7 @@ _sizes = st.sampled_from([0.0, 0.5, 1.0, 2.0, 3.0, 8.0, 64.0])
 def test_random_dyadic_inputs(edge3, gaps, sizes, actions):
     arrival = np.cumsum(gaps) + 3.0
     run_both(edge3, arrival, sizes, fixed(actions), exact=True)
-    run_both(edge3, arrival, sizes, by_heuristic("shortest_expected_processing_time"), exact=True)
+    run_both(edge3, arrival, sizes, by_heuristic("earliest_finish"), exact=True)
 
 
 # --- vmap and jit ----------------------------------------------------------------------------

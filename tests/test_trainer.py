@@ -61,9 +61,9 @@ def test_evaluate_scores_policy_and_heuristics_on_the_same_test_inputs():
     cfg = tiny_config("load_balance")
     result = train(cfg)
     scores = evaluate(cfg, result.params, num_inputs=5)
-    assert set(scores) >= {"policy", "shortest_expected_processing_time", "uniform_random"}
+    assert set(scores) >= {"policy", "earliest_finish", "uniform_random"}
     assert all(len(s["returns"]) == 5 for s in scores.values())
-    assert scores["shortest_expected_processing_time"]["mean"] > scores["uniform_random"]["mean"]
+    assert scores["earliest_finish"]["mean"] > scores["uniform_random"]["mean"]
 
 
 def test_test_inputs_come_from_a_stream_training_never_uses():

@@ -203,13 +203,13 @@ def _rates(sim: LoadBalanceReference) -> list[float]:
     return [s.rate for s in sim.servers]
 
 
-def sept_costs(sim: LoadBalanceReference) -> list[float]:
+def finish_costs(sim: LoadBalanceReference) -> list[float]:
     size, *work = sim.observation()
     return [(w + size) / r for w, r in zip(work, _rates(sim), strict=True)]
 
 
-def shortest_expected_processing_time(sim: LoadBalanceReference) -> int:
-    return argmin_prefer_fast(sept_costs(sim), _rates(sim))
+def earliest_finish(sim: LoadBalanceReference) -> int:
+    return argmin_prefer_fast(finish_costs(sim), _rates(sim))
 
 
 def least_work_left(sim: LoadBalanceReference) -> int:
@@ -225,7 +225,7 @@ def round_robin(sim: LoadBalanceReference) -> int:
 
 
 HEURISTICS: dict[str, Callable[[LoadBalanceReference], int]] = {
-    "shortest_expected_processing_time": shortest_expected_processing_time,
+    "earliest_finish": earliest_finish,
     "least_work_left": least_work_left,
     "join_shortest_queue": join_shortest_queue,
     "round_robin": round_robin,
@@ -233,7 +233,7 @@ HEURISTICS: dict[str, Callable[[LoadBalanceReference], int]] = {
 
 # The cost each heuristic minimises (for telling near-ties apart in tests); None: no cost.
 HEURISTIC_COSTS: dict[str, Callable[[LoadBalanceReference], Sequence[float]] | None] = {
-    "shortest_expected_processing_time": sept_costs,
+    "earliest_finish": finish_costs,
     "least_work_left": lambda sim: sim.observation()[1:],
     "join_shortest_queue": LoadBalanceReference.queue_lengths,
     "round_robin": None,
