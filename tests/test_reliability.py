@@ -2,6 +2,7 @@
 problem and what is allowed, and it comes before any long work (no XLA compilation has
 started when it is raised)."""
 
+import ast
 import contextlib
 import json
 import os
@@ -125,18 +126,30 @@ def test_bad_input_gets_a_clear_error_before_any_work(tmp_path, call, error, pat
     assert re.search(pattern, str(raised.value)), str(raised.value)
 
 
+def _test_functions() -> set[str]:
+    """The names of the test functions defined in tests/*.py (read, not imported)."""
+    names = set()
+    for file in (ROOT / "tests").glob("test_*.py"):
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name.startswith("test_"):
+                names.add(node.name)
+    return names
+
+
 def test_every_row_of_the_reliability_table_has_a_test():
+    """A row counts as tested when it is a case of the parametrized test above, or when some
+    tests/*.py defines ``test_<row id with _ for ->``; no name is listed by hand."""
     doc = (ROOT / "docs" / "RELIABILITY.md").read_text()
-    rows = set(re.findall(r"^\| `([a-z0-9-]+)` \|", doc, re.M))
-    tested = {c[0] for c in CASES} | {
-        "checkpoint-of-another-config",  # the tests below
-        "unwritable-run-folder",
-        "resume-changed-config",
-        "env-kwargs-not-json",
-        "nan-during-training",  # tests/test_runs.py::test_a_nan_stops_training_...
-    }
-    assert rows == tested, (rows - tested, tested - rows)
-    assert len(rows) >= 15
+    rows = re.findall(r"^\| `([a-z0-9-]+)` \|", doc, re.M)
+    assert len(rows) == len(set(rows)), "a row id is used twice"
+    functions = _test_functions()
+    cases = {c[0] for c in CASES}
+    untested = [
+        r for r in rows if r not in cases and f"test_{r.replace('-', '_')}" not in functions
+    ]
+    assert not untested, f"rows without a test: {untested}"
+    assert not cases - set(rows), f"cases without a row: {sorted(cases - set(rows))}"
+    assert len(rows) >= 30
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
@@ -164,12 +177,15 @@ def test_checkpoint_of_another_config(tmp_path):
         train(cfg.replace(baseline="multi"), run_dir=tmp_path / "r", resume=True)
 
 
-def test_resume_changed_config_and_env_kwargs_not_json(tmp_path, capsys):
+def test_resume_changed_config(tmp_path, capsys):
     write(tmp_path / "r" / "config.json", json.dumps(tiny_config().to_dict()))
     (tmp_path / "r" / "checkpoints").mkdir()
     with no_compilation():
         assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
     assert "only --num-iterations may change, but these differ: gamma" in capsys.readouterr().err
+
+
+def test_env_kwargs_not_json(capsys):
     with no_compilation(), pytest.raises(SystemExit):
         cli.main(["--env-kwargs", "{num_jobs: 3}"])
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err

@@ -86,7 +86,7 @@ def test_resuming_with_another_config_is_refused(finished_run):
         train(cfg.replace(hidden_sizes=(32, 8)), run_dir=path, resume=True)
 
 
-def test_a_nan_stops_training_naming_iteration_and_quantity_keeping_the_last_good_checkpoint(
+def test_nan_during_training(
     tmp_path,
 ):
     class Poisoned(Trainer):
