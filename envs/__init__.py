@@ -12,9 +12,13 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import inspect
+import typing
 from typing import Any
 
+import numpy as np
+
 from envs.base import InputDrivenEnv
+from envs.typecheck import FLOAT32_MAX, check_all
 
 # name -> (module, class, default overrides). Modules import lazily, so that `import envs`
 # stays cheap and the MJX environments load MuJoCo only when asked for.
@@ -47,7 +51,12 @@ def registered() -> list[str]:
 
 
 def make(name: str, **overrides: Any) -> InputDrivenEnv:
-    """Build a registered environment; keyword overrides replace default parameters."""
+    """Build a registered environment; keyword overrides replace default parameters.
+
+    Each override is checked against its annotation in the class's ``make_params``
+    (``envs.typecheck``: an int size refuses ``True``, a float must be finite in float32, ...)
+    before the environment checks its values, and the built parameters' arrays must all be
+    finite (float32): a parameter that overflows is an error here, not a NaN in training."""
     if name not in registered():
         raise ValueError(f"unknown env {name!r}; registered envs: {', '.join(registered())}")
     module, cls, defaults = _REGISTRY[name]
@@ -63,9 +72,25 @@ def make(name: str, **overrides: Any) -> InputDrivenEnv:
             f"{name} has no parameter {', '.join(map(repr, unknown))}; its parameters are: "
             f"{', '.join(allowed)}"
         )
-    env = env_cls(**{**defaults, **overrides})
+    hints = typing.get_type_hints(env_cls.make_params)
+    values = check_all(f"{name} parameter ", hints, {**defaults, **overrides})
+    env = env_cls(**values)
     env.name = name
+    _check_finite_params(name, env.default_params)
     return env
+
+
+def _check_finite_params(name: str, params: Any) -> None:
+    import jax  # envs.base imports it already
+
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        value = np.asarray(leaf)  # on the host: no compiled work
+        if np.issubdtype(value.dtype, np.inexact) and not np.all(np.isfinite(value)):
+            raise ValueError(
+                f"{name} parameter {jax.tree_util.keystr(path).lstrip('.')} holds "
+                f"{value.tolist() if value.size <= 8 else 'non-finite values'} in float32: "
+                f"parameters must be finite and fit float32 (|x| <= {FLOAT32_MAX:.4g})"
+            )
 
 
 __all__ = ["InputDrivenEnv", "make", "registered"]

@@ -33,6 +33,7 @@ subtracts exactly; that keeps 100,000-job episodes accurate in float32.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import chex
@@ -140,7 +141,7 @@ class LoadBalance(InputDrivenEnv):
     def make_params(
         self,
         num_servers: int = 10,
-        service_rates: Any = None,
+        service_rates: Sequence[float] | None = None,
         num_jobs: int = 500,
         mean_interarrival: float = 55.0,
         job_size_scale: float = 100.0,

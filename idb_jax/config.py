@@ -10,14 +10,18 @@ steps at 1e-4 and learns at 1e-3. The dataclass is also the command line of ``tr
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tyro
+
+from envs.typecheck import check as check_type
 
 
 def _json_dict(args: list[str]) -> dict[str, Any]:
@@ -159,6 +163,8 @@ class TrainConfig:
     for the rest."""
 
     def __post_init__(self) -> None:
+        for name, value in conform_fields(self).items():
+            object.__setattr__(self, name, value)  # e.g. a JSON list as the declared tuple
         validate(self)
 
     @property
@@ -184,10 +190,7 @@ class TrainConfig:
                 f"unknown TrainConfig field(s) {', '.join(unknown)}; the fields are: "
                 f"{', '.join(sorted(names))}"
             )
-        values = dict(values)
-        if isinstance(values.get("hidden_sizes"), list):
-            values["hidden_sizes"] = tuple(values["hidden_sizes"])
-        return cls(**values)
+        return cls(**values)  # each value checked against its annotation in __post_init__
 
     def save(self, path: str | Path) -> Path:
         """Write the config as JSON, atomically (a crash never leaves half a file)."""
@@ -204,7 +207,10 @@ class TrainConfig:
             raise ValueError(f"config file {path} is not valid JSON: {e}") from None
         if not isinstance(values, dict):
             raise ValueError(f"config file {path} must hold a JSON object of TrainConfig fields")
-        return cls.from_dict(values)
+        try:
+            return cls.from_dict(values)
+        except ValueError as e:
+            raise ValueError(f"config file {path}: {e}") from None
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """``{field: (self's value, other's value)}`` for the fields that differ."""
@@ -245,8 +251,31 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
+@functools.cache
+def field_types() -> dict[str, Any]:
+    """``TrainConfig``'s fields and their annotations (resolved; ``Annotated`` extras off)."""
+    hints = typing.get_type_hints(TrainConfig)
+    return {f.name: hints[f.name] for f in dataclasses.fields(TrainConfig)}
+
+
+def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
+    """Check every field against its annotation (``envs.typecheck``: Literal choices, bool vs
+    int, numbers in strings, lists of ints, ``X | None``, floats finite in float32); returns the
+    fields whose value must be stored in its declared type (an int for a float, a list for a
+    tuple). Raises one ``ValueError`` line naming the field, what it allows and the value."""
+    changed = {}
+    for name, hint in field_types().items():
+        value = getattr(cfg, name)
+        conformed = check_type("", name, value, hint)
+        if type(conformed) is not type(value) or conformed != value:
+            changed[name] = conformed
+    return changed
+
+
 def validate(cfg: TrainConfig) -> None:
-    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work."""
+    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work. The types
+    are checked first (``conform_fields``), so the checks below compare numbers with numbers."""
+    conform_fields(cfg)
     import envs  # the registry only; environments import lazily
     from idb_jax.algos import REGISTRY as ALGOS
     from idb_jax.baselines import REGISTRY as BASELINES

@@ -5,8 +5,10 @@ started when it is raised)."""
 import ast
 import contextlib
 import json
+import math
 import os
 import re
+import typing
 from pathlib import Path
 
 import pytest
@@ -18,6 +20,7 @@ import envs.load_balance
 import train as cli
 from idb_jax import TrainConfig, train
 from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax.config import field_types
 from idb_jax.runs import check_writable
 from tests.conftest import tiny_config
 
@@ -45,6 +48,10 @@ def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
     return path
+
+
+def config_file(p: Path, **fields) -> TrainConfig:
+    return TrainConfig.load(write(p / "c.json", json.dumps(fields)))
 
 
 def abr_with_traces(tmp_path, files: dict[str, str] | None):
@@ -113,6 +120,38 @@ CASES = [
     ("resume-without-checkpoints",
      lambda p: train(tiny_config(), run_dir=p / "empty", resume=True), FileNotFoundError,
      r"cannot resume .*empty: it has no checkpoints/ folder"),
+    # Types, checked against each field's annotation (issue 17, item 1).
+    ("config-bool-as-string", lambda p: config_file(p, normalize_observations="false"),
+     ValueError, r"c.json: normalize_observations must be true or false, got the string "
+     r"'false' \(write false without quotes\)$"),
+    ("config-unknown-choice", lambda p: config_file(p, eval_mode="best"), ValueError,
+     r"c.json: eval_mode must be one of 'sample', 'greedy', got 'best' \(str\)$"),
+    ("config-bool-for-int", lambda p: config_file(p, num_iterations=True), ValueError,
+     r"c.json: num_iterations must be an integer, got True \(bool\)$"),
+    ("config-number-as-string", lambda p: config_file(p, gamma="0.9"), ValueError,
+     r"c.json: gamma must be a finite number that fits float32 \(\|x\| <= 3.403e\+38\), "
+     r"got the string '0.9' \(write 0.9 without quotes\)$"),
+    ("config-list-of-ints", lambda p: config_file(p, hidden_sizes=[16, "8"]), ValueError,
+     r"hidden_sizes must be a list of integers, got \[16, '8'\] \(list\)$"),
+    ("wrong-type-in-python", lambda p: TrainConfig(num_seeds=2.0), ValueError,
+     r"^num_seeds must be an integer, got 2.0 \(float\)$"),
+    ("optional-field-wrong-type", lambda p: TrainConfig(inner_sample_steps="all"), ValueError,
+     r"^inner_sample_steps must be an integer or None \(null in JSON\), got 'all' \(str\)$"),
+    ("env-kwargs-bool-for-int", lambda p: envs.make("load_balance", num_jobs=True), ValueError,
+     r"^load_balance parameter num_jobs must be an integer, got True \(bool\)$"),
+    # Numbers the host can refuse before compiling (items 2 and 3).
+    ("infinite-learning-rate", lambda p: TrainConfig(learning_rate=math.inf), ValueError,
+     r"^learning_rate must be a finite number that fits float32 .*, got inf \(float\)$"),
+    ("infinite-reward-scale", lambda p: TrainConfig(reward_scale=math.inf), ValueError,
+     r"^reward_scale must be a finite number that fits float32 .* or None .*, got inf"),
+    ("env-parameter-overflows-float32",
+     lambda p: envs.make("load_balance", job_size_scale=1e39), ValueError,
+     r"^load_balance parameter job_size_scale must be a finite number that fits float32 "
+     r"\(\|x\| <= 3.403e\+38\), got 1e\+39 \(float\)$"),
+    ("env-list-parameter-overflows-float32",
+     lambda p: envs.make("load_balance_2", service_rates=[1e39, 1.0]), ValueError,
+     r"^load_balance_2 parameter service_rates must be a list of finite numbers that fit "
+     r"float32 .*, got \[1e\+39, 1.0\]"),
 ]  # fmt: skip
 
 
@@ -152,6 +191,12 @@ def test_every_row_of_the_reliability_table_has_a_test():
     assert len(rows) >= 30
 
 
+def one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
 def test_unwritable_run_folder(tmp_path):
     locked = tmp_path / "locked"
@@ -166,6 +211,61 @@ def test_unwritable_run_folder_under_a_file(tmp_path):
     write(tmp_path / "file", "x")
     with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
         check_writable(tmp_path / "file" / "run")
+
+
+def test_config_seed_not_a_number(tmp_path, capsys):
+    """A config file's bad value fails in one line, before the run folder is created."""
+    file = write(tmp_path / "c.json", json.dumps({"env": "grid_world_1d", "seed": "abc"}))
+    with no_compilation():
+        assert cli.main(["--config", str(file), "--runs-root", str(tmp_path / "runs")]) == 2
+    assert re.fullmatch(
+        r"train.py: error: config file .*c.json: seed must be an integer, got 'abc' \(str\)",
+        one_line(capsys.readouterr().err),
+    )
+    assert not (tmp_path / "runs").exists()
+
+
+def _wrong_values(hint) -> list:
+    """Values of the wrong type for an annotation: always an object(); True where an integer
+    is allowed (bool is an int in Python), the string "1" for a number, and inf, nan and
+    1e39 (float32's inf) where a float is."""
+    options = typing.get_args(hint) or (hint,)
+    wrong = [object()]
+    if int in options or float in options:
+        wrong += [True, "1"]
+    if float in options:
+        wrong += [math.inf, math.nan, 1e39]
+    return wrong
+
+
+def test_every_field_type_checked():
+    """Every TrainConfig field, read from the dataclass (a field added later is covered),
+    refuses values of another type, in one line naming it, before any work."""
+    assert len(field_types()) >= 40
+    for name, hint in field_types().items():
+        for value in _wrong_values(hint):
+            with no_compilation(), pytest.raises(ValueError) as raised:
+                TrainConfig(**{name: value})
+            assert re.fullmatch(rf"{name} must be .*, got .*", str(raised.value)), str(raised.value)
+    defaults = TrainConfig()
+    assert TrainConfig.from_dict(json.loads(json.dumps(defaults.to_dict()))) == defaults
+
+
+def test_every_env_parameter_type_checked():
+    """Every parameter of every registered environment's ``make_params`` (read from its
+    annotations) refuses values of another type, before the environment is built."""
+    checked = 0
+    for name in envs.registered():
+        env_cls = envs.make(name).__class__
+        hints = typing.get_type_hints(env_cls.make_params)
+        hints.pop("return", None)
+        for param, hint in hints.items():
+            for value in _wrong_values(hint):
+                with no_compilation(), pytest.raises(ValueError) as raised:
+                    envs.make(name, **{param: value})
+                assert re.fullmatch(rf"{name} parameter {param} must be .*", str(raised.value))
+                checked += 1
+    assert checked >= 100
 
 
 def test_checkpoint_of_another_config(tmp_path):

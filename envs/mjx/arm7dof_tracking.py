@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from typing import Any
 
 import chex
@@ -128,8 +129,8 @@ class Arm7DofTracking(InputDrivenEnv):
         self,
         frame_skip: int = 5,
         episode_length: int = 1000,
-        target_low: Any = (-0.1, -0.2, -0.5),
-        target_high: Any = (0.4, 0.2, 0.5),
+        target_low: Sequence[float] = (-0.1, -0.2, -0.5),
+        target_high: Sequence[float] = (0.4, 0.2, 0.5),
         target_step_std: float = 0.1,
         ctrl_cost_weight: float = 0.0,
         reset_noise_scale: float = 0.1,
