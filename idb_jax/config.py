@@ -331,6 +331,11 @@ def validate(cfg: TrainConfig) -> None:
         f"reward_scale must be > 0 (or None for the env's hint), got {cfg.reward_scale}",
     )
     _check(
+        cfg.max_grad_norm is None or cfg.max_grad_norm > 0,
+        f"max_grad_norm must be > 0 or None (no clipping), got {cfg.max_grad_norm}: 0 would "
+        f"freeze the policy and a negative norm flip the gradient",
+    )
+    _check(
         len(cfg.hidden_sizes) >= 1 and all(h >= 1 for h in cfg.hidden_sizes),
         f"hidden_sizes must be non-empty positive sizes, got {cfg.hidden_sizes}",
     )

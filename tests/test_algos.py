@@ -169,3 +169,25 @@ def test_train_with_ppo_and_trpo_runs_without_nan(algo, baseline, gae_lambda):
     for name, values in result.metrics.items():
         assert np.all(np.isfinite(values)), name
     assert np.all(np.isfinite(result.evaluations["test_return"]))
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.05, None], ids=["clipped", "unclipped"])
+def test_max_grad_norm_clips_the_policy_gradient(max_grad_norm):
+    """The step Adam takes sees the policy gradient clipped to max_grad_norm (its first moment
+    after one step is (1 - beta1) times that gradient), and the raw norm is the grad_norm
+    metric; None leaves it as it is."""
+    import optax
+
+    net, dist = bandit(continuous=False)
+    cfg = tiny_config(max_grad_norm=max_grad_norm)
+    algo = REGISTRY["a2c"](net, dist, cfg)
+    params = net.init(jax.random.key(0), jnp.zeros(2))
+    batch = bandit_batch(jax.random.key(1), net, dist, params, False)
+    batch = batch._replace(advantage=100.0 * batch.advantage)  # a large gradient
+    update = jax.jit(algo.update)  # one compile instead of op by op
+    _, opt_state, metrics = update(params, algo.init(params), batch, jnp.int32(0))
+    raw = float(metrics["grad_norm"])
+    assert raw > 0.5
+    seen = float(optax.tree.norm(optax.tree.get(opt_state, "mu"))) / 0.1  # 1 - beta1
+    expected = raw if max_grad_norm is None else max_grad_norm
+    np.testing.assert_allclose(seen, expected, rtol=1e-4)

@@ -152,6 +152,10 @@ CASES = [
      lambda p: envs.make("load_balance_2", service_rates=[1e39, 1.0]), ValueError,
      r"^load_balance_2 parameter service_rates must be a list of finite numbers that fit "
      r"float32 .*, got \[1e\+39, 1.0\]"),
+    ("max-grad-norm-negative", lambda p: TrainConfig(max_grad_norm=-1.0), ValueError,
+     r"^max_grad_norm must be > 0 or None \(no clipping\), got -1.0"),
+    ("max-grad-norm-zero", lambda p: TrainConfig(max_grad_norm=0.0), ValueError,
+     r"^max_grad_norm must be > 0 or None \(no clipping\), got 0.0"),
 ]  # fmt: skip
 
 
