@@ -24,6 +24,23 @@ class CheckpointMismatch(ValueError):
     """The checkpoint on disk was written by a run with other shapes (another config)."""
 
 
+class NonFiniteCheckpoint(ValueError):
+    """A state to checkpoint, or a checkpoint on disk, holds NaN or inf: it is no state to
+    resume from, so it is never written, and never restored."""
+
+
+def first_nonfinite(tree: Any) -> str | None:
+    """The path of the first floating-point leaf of ``tree`` holding NaN or inf (None: all
+    finite); checked on the host."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if _is_key(leaf):
+            continue
+        value = np.asarray(leaf)
+        if np.issubdtype(value.dtype, np.inexact) and not np.all(np.isfinite(value)):
+            return jax.tree_util.keystr(path).lstrip(".") or "the value"
+    return None
+
+
 def _is_key(x: Any) -> bool:
     return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
@@ -73,6 +90,14 @@ class Checkpointer:
         return self.manager.latest_step()
 
     def save(self, iteration: int, state: Any, history: dict[str, np.ndarray]) -> None:
+        """Write a checkpoint; refuses (``NonFiniteCheckpoint``) one that holds NaN or inf."""
+        bad = first_nonfinite(state)
+        bad = f"state {bad}" if bad else first_nonfinite(dict(history))
+        if bad:
+            raise NonFiniteCheckpoint(
+                f"refusing to checkpoint iteration {iteration} in {self.folder}: {bad} holds "
+                f"NaN or inf, and a checkpoint must be a good state to resume from"
+            )
         item = {"state": _flatten_state(state), "history": dict(history)}
         self.manager.save(iteration, args=ocp.args.StandardSave(item), force=True)
         self.manager.wait_until_finished()
@@ -84,6 +109,13 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.folder}")
         item = self.manager.restore(step, args=ocp.args.StandardRestore())
+        bad = first_nonfinite(dict(item))
+        if bad:
+            raise NonFiniteCheckpoint(
+                f"the checkpoint of iteration {step} in {self.folder} holds NaN or inf ({bad}): "
+                f"it is no state to resume from; delete {self.folder / str(step)} to resume "
+                f"from the one before"
+            )
         state = _unflatten_state(dict(item["state"]), template, self.folder)
         history = {k: np.asarray(v) for k, v in item["history"].items()}
         return state, history

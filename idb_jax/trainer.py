@@ -279,6 +279,12 @@ class TrainingDiverged(FloatingPointError):
     """A metric or a learned parameter became NaN or infinite."""
 
 
+_ENV_HINT = (
+    "The environment's observations or rewards are NaN or overflow float32 before any "
+    "learning: check env_kwargs (e.g. a size or scale near float32's limit) and the inputs"
+)
+
+
 class TrainResult(NamedTuple):
     params: Any  # policy parameters and observation statistics (a leading seed axis if >1)
     metrics: dict[str, np.ndarray]  # per iteration: [num_iterations] or [num_seeds, num_iterations]
@@ -419,6 +425,17 @@ def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) ->
     return min(bad) if bad else None
 
 
+def _finite_members(tree: Any, members: int) -> np.ndarray:
+    """``[members]``: whether each member's floating-point values in ``tree`` (leaves with a
+    leading member axis, already on the host) are all finite."""
+    ok = np.ones(members, bool)
+    for leaf in jax.tree.leaves(tree):
+        value = np.asarray(leaf)
+        if np.issubdtype(value.dtype, np.inexact):
+            ok &= np.isfinite(value.reshape(members, -1)).all(1)
+    return ok
+
+
 def _chunk_rows(
     metrics: dict[str, np.ndarray],
     first: int,
@@ -493,6 +510,14 @@ def train(
     def member(values: dict[str, jax.Array]) -> Trainer:
         return trainer.with_swept(values) if values else trainer
 
+    def which(index: int) -> str:
+        """Member ``index`` in words: its seed (and sweep setting)."""
+        setting = members.settings[index // cfg.num_seeds]
+        return f"seed {cfg.seed + index % cfg.num_seeds}" + (f", {setting}" if setting else "")
+
+    # On several hosts the seed axis spans processes: gather it everywhere to log it.
+    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
+
     writer = checkpoints = None
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
@@ -512,9 +537,24 @@ def train(
     else:
         state = placement.place_state(jax.jit(init)(values, members.keys))
         history = History()
+        # The initial state (its observation statistics come from a batch of the untrained
+        # policy) and the first test below are checked like every chunk, before anything is
+        # written: a NaN at iteration 0 must not become the "last good" checkpoint.
+        parts = fetch({k: getattr(state, k) for k in STATE_PARTS})
+        ok = {k: _finite_members(v, members.size)[:, None] for k, v in parts.items()}
+        bad = _first_bad({}, ok)
+        if bad is not None:
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(bad[1])}), before any update: the "
+                f"initial {bad[2]} is NaN or infinite. {_ENV_HINT}"
+            )
     heuristics = evaluate_heuristics(trainer, test_inputs)
-    if writer is not None:
-        writer.start(heuristics, history.iterations if resume else None)
+    for name, returns in heuristics.items():
+        if not np.all(np.isfinite(returns)):
+            raise TrainingDiverged(
+                f"the heuristic {name!r} scores NaN or infinite test returns on {cfg.env}, so "
+                f"the environment itself is not finite. {_ENV_HINT}"
+            )
 
     chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
     chunk = functools.partial(chunk, values)
@@ -522,15 +562,22 @@ def train(
         first_test = jax.jit(
             jax.vmap(lambda v, s, z: member(v).evaluate(s, z), in_axes=(0, 0, None))
         )(values, state, test_inputs)
-        history.add_evaluation(0, np.asarray(first_test))
-        if writer is not None:
+        first_test = np.asarray(fetch(first_test))
+        ok = _finite_members(first_test, members.size)
+        if not ok.all():
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(int(np.argmin(ok)))}), before any "
+                f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
+            )
+        history.add_evaluation(0, first_test)
+    if writer is not None:
+        writer.start(heuristics, history.iterations if resume else None)
+        if not resume:
             writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
             checkpoints.save(0, state, history.arrays())
     env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
     pending = chunk(state, test_inputs) if history.iterations < total else None
-    # On several hosts the seed axis spans processes: gather it everywhere to log it.
-    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
     try:
         while pending is not None:
             new_state, metrics, test_returns, finite = pending
@@ -540,22 +587,22 @@ def train(
             # so the device never waits for the host.
             pending = chunk(new_state, test_inputs) if done < total else None
             metrics, test_returns, finite = fetch((metrics, test_returns, finite))
-            bad = _first_bad(
-                {k: v[:, : done - first] for k, v in metrics.items()},
-                {k: v[:, : done - first] for k, v in finite.items()},
+            span = done - first
+            finite = {k: v[:, :span] for k, v in finite.items()}
+            tested = _finite_members(test_returns, members.size)[:, None]  # after the chunk
+            finite["test_return"] = np.concatenate(
+                [np.ones((members.size, span - 1), bool), tested], axis=1
             )
+            bad = _first_bad({k: v[:, :span] for k, v in metrics.items()}, finite)
             if bad is not None:
                 offset, index, quantity = bad
-                seed = cfg.seed + index % cfg.num_seeds
-                setting = members.settings[index // cfg.num_seeds]
-                which = f"seed {seed}" + (f", {setting}" if setting else "")
                 where = ""
                 if checkpoints is not None:
                     if checkpoints.latest() != first:
                         checkpoints.save(first, state, history.arrays())
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
                 raise TrainingDiverged(
-                    f"training diverged at iteration {first + offset + 1} ({which}): "
+                    f"training diverged at iteration {first + offset + 1} ({which(index)}): "
                     f"{quantity} became NaN or infinite{where}. Lower the "
                     f"learning rates, set max_grad_norm, or check the inputs for NaN"
                 )

@@ -11,6 +11,7 @@ import re
 import typing
 from pathlib import Path
 
+import numpy as np
 import pytest
 from jax import monitoring
 
@@ -19,10 +20,11 @@ import envs.abr
 import envs.load_balance
 import train as cli
 from idb_jax import TrainConfig, train
-from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
 from idb_jax.config import field_types
 from idb_jax.runs import check_writable
-from tests.conftest import tiny_config
+from idb_jax.trainer import TrainingDiverged
+from tests.conftest import TINY_ENVS, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPILES = []
@@ -270,6 +272,37 @@ def test_every_env_parameter_type_checked():
                 assert re.fullmatch(rf"{name} parameter {param} must be .*", str(raised.value))
                 checked += 1
     assert checked >= 100
+
+
+def test_nan_checkpoint_refused(tmp_path):
+    """A state holding NaN or inf is never written as a checkpoint, and one on disk (from an
+    older version) is never restored."""
+    checkpoints = Checkpointer(tmp_path / "checkpoints")
+    history = {"eval_iteration": np.arange(2)}
+    with no_compilation(), pytest.raises(NonFiniteCheckpoint, match=r"refusing to checkpoint"):
+        checkpoints.save(2, {"w": np.array([1.0, np.nan])}, history)
+    with pytest.raises(NonFiniteCheckpoint, match=r"history.* NaN or inf|NaN or inf"):
+        checkpoints.save(2, {"w": np.ones(2)}, {"test_return": np.array([np.inf])})
+    assert checkpoints.latest() is None
+    item = {"state": {"00000": np.array([np.inf])}, "history": history}
+    import orbax.checkpoint as ocp
+
+    checkpoints.manager.save(4, args=ocp.args.StandardSave(item), force=True)
+    checkpoints.manager.wait_until_finished()
+    with pytest.raises(NonFiniteCheckpoint, match=r"iteration 4 .* holds NaN or inf"):
+        checkpoints.restore({"w": np.ones(1)})
+    checkpoints.close()
+
+
+def test_nan_at_iteration_0(tmp_path):
+    """Job sizes that overflow float32 in the very first batch (the scale itself fits): the
+    run stops at iteration 0, before writing heuristics, evaluations or a checkpoint."""
+    cfg = tiny_config(env_kwargs={**TINY_ENVS["load_balance_2"], "job_size_scale": 1e38})
+    with pytest.raises(TrainingDiverged, match=r"iteration 0 \(seed 0\), before any update"):
+        train(cfg, run_dir=tmp_path / "r")
+    assert not (tmp_path / "r" / "heuristics.json").exists()
+    assert not (tmp_path / "r" / "evaluations.jsonl").exists()
+    assert not list((tmp_path / "r" / "checkpoints").iterdir())
 
 
 def test_checkpoint_of_another_config(tmp_path):

@@ -86,21 +86,47 @@ def test_resuming_with_another_config_is_refused(finished_run):
         train(cfg.replace(hidden_sizes=(32, 8)), run_dir=path, resume=True)
 
 
-def test_nan_during_training(
-    tmp_path,
-):
-    class Poisoned(Trainer):
-        def iteration(self, state):
-            new, metrics = super().iteration(state)
-            poison = lambda x: jnp.where(state.iteration == 4, jnp.nan, x)
-            return new.replace(policy_params=jax.tree.map(poison, new.policy_params)), metrics
+class PoisonedUpdate(Trainer):
+    """The update of iteration 5 (from the state after 4) makes the policy NaN."""
 
+    def iteration(self, state):
+        new, metrics = super().iteration(state)
+        poison = lambda x: jnp.where(state.iteration == 4, jnp.nan, x)
+        return new.replace(policy_params=jax.tree.map(poison, new.policy_params)), metrics
+
+
+class PoisonedFirstTest(Trainer):
+    """The untrained policy scores NaN on the test inputs (iteration 0)."""
+
+    def evaluate(self, state, test_inputs):
+        return super().evaluate(state, test_inputs) * jnp.nan
+
+
+@pytest.mark.parametrize(
+    ("poisoned", "pattern", "last_good"),
+    [
+        (PoisonedUpdate, r"iteration 5 .*policy_params.*iteration 4", 4),
+        (PoisonedFirstTest, r"iteration 0 \(seed 0\), before any update: the untrained", None),
+    ],
+    ids=["at-iteration-4", "at-iteration-0"],
+)
+def test_nan_during_training(tmp_path, poisoned, pattern, last_good):
+    """A NaN stops training naming the iteration and the quantity, keeping the last good
+    checkpoint; at iteration 0 nothing is logged or checkpointed at all."""
     cfg = tiny_config(num_iterations=8, eval_every=2)
-    with pytest.raises(TrainingDiverged, match=r"iteration 5 .*policy_params.*iteration 4"):
-        train(cfg, trainer=Poisoned(cfg), run_dir=tmp_path / "r")
-    assert max(int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir()) == 4
+    with pytest.raises(TrainingDiverged, match=pattern):
+        train(cfg, trainer=poisoned(cfg), run_dir=tmp_path / "r")
+    steps = [int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir()]
     rows = read_jsonl(tmp_path / "r" / "metrics.jsonl")
-    assert rows[-1]["iteration"] == 4 and all(np.isfinite(r["train_return"]) for r in rows)
+    evaluations = read_jsonl(tmp_path / "r" / "evaluations.jsonl")
+    if last_good is None:
+        assert steps == [] and rows == [] and evaluations == []
+        assert not (tmp_path / "r" / "heuristics.json").exists()
+    else:
+        assert max(steps) == last_good
+        assert rows[-1]["iteration"] == last_good
+        assert all(np.isfinite(r["train_return"]) for r in rows)
+        assert all(np.isfinite(e["test_return_mean"]) for e in evaluations)
 
 
 def test_cli_saves_a_config_and_runs_from_it_with_overrides(tmp_path, capsys):
