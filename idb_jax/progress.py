@@ -3,7 +3,8 @@
 On a terminal: a tqdm bar over iterations with env steps per second, the latest train
 return and test reward, and tqdm's time left. Elsewhere (CI logs, files, notebooks' captured
 output): one plain line per evaluation, so logs stay readable. It runs between compiled
-chunks of ``eval_every`` iterations, never inside them.
+chunks of ``eval_every`` iterations, never inside them. A ``warning`` in the info (``train``
+gives one while the policy has stalled) is printed after the numbers.
 """
 
 from __future__ import annotations
@@ -34,21 +35,23 @@ class Progress:
         steps, seconds = info["env_steps"], info.get("seconds", 0.0)
         rate = (steps - self.last[0]) / max(seconds - self.last[1], 1e-9)
         self.last = (steps, seconds)
+        warning = info.get("warning")
         if self.bar is not None:
             self.bar.update(iteration - self.done)
-            self.bar.set_postfix(
-                {
-                    "steps/s": f"{rate:.3g}",
-                    "train": f"{info['train_return']:.4g}",
-                    "test": f"{info['test_return']:.4g}",
-                },
-                refresh=True,
-            )
+            postfix = {
+                "steps/s": f"{rate:.3g}",
+                "train": f"{info['train_return']:.4g}",
+                "test": f"{info['test_return']:.4g}",
+            }
+            if warning:
+                postfix["WARNING"] = warning.split(":")[0]
+            self.bar.set_postfix(postfix, refresh=True)
         elif self.mode == "lines":
             print(
                 f"iteration {iteration:6d}/{self.total}  train return "
                 f"{info['train_return']:12.5g}  test return {info['test_return']:12.5g}  "
-                f"{rate:10.0f} env steps/s  {info.get('seconds', 0.0):7.0f} s",
+                f"{rate:10.0f} env steps/s  {info.get('seconds', 0.0):7.0f} s"
+                + (f"  WARNING: {warning}" if warning else ""),
                 file=self.stream,
                 flush=True,
             )

@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import functools
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -219,6 +220,11 @@ class Trainer:
             **algo_metrics,
             **base_metrics,
         }
+        if "grad_norm" in algo_metrics:
+            # Exactly zero: no step of any algorithm can move the policy (a saturated softmax
+            # after too large a learning rate gives this from one iteration to the next); a
+            # small but nonzero norm is ordinary convergence and is not flagged.
+            metrics["policy_stalled"] = (algo_metrics["grad_norm"] == 0).astype(jnp.float32)
         return new_state, metrics
 
     # --- evaluation -------------------------------------------------------------------------
@@ -277,6 +283,54 @@ def finite_parts(state: TrainState) -> dict[str, jax.Array]:
 
 class TrainingDiverged(FloatingPointError):
     """A metric or a learned parameter became NaN or infinite."""
+
+
+class PolicyStalledWarning(RuntimeWarning):
+    """The policy gradient has been exactly zero for ``STALL_ITERATIONS`` iterations in a row:
+    the policy no longer learns (collapsed to a deterministic policy, or dead gradients)."""
+
+
+STALL_ITERATIONS = 5  # consecutive iterations of policy_stalled before the warning
+COLLAPSED_ENTROPY = 1e-3  # nats per step: below it (discrete actions), "collapsed"
+
+
+class StallTracker:
+    """Per member, how many iterations in a row (up to now) the metric ``policy_stalled``
+    was 1; ``warning()`` describes the worst member once that reaches ``STALL_ITERATIONS``."""
+
+    def __init__(self, members: int, discrete: bool, describe: Callable[[int], str]):
+        self.run = np.zeros(members, np.int64)
+        self.entropy = np.full(members, np.nan)
+        self.discrete, self.describe = discrete, describe
+        self.warned = False
+
+    def add(self, metrics: dict[str, np.ndarray]) -> None:
+        """``metrics``: ``[members, iterations]`` arrays of consecutive iterations."""
+        stalled = metrics.get("policy_stalled")
+        if stalled is None:
+            return
+        for i in range(stalled.shape[1]):
+            self.run = np.where(stalled[:, i] > 0, self.run + 1, 0)
+        if "entropy" in metrics:
+            self.entropy = metrics["entropy"][:, -1]
+
+    def warning(self) -> str | None:
+        if self.run.max(initial=0) < STALL_ITERATIONS:
+            return None
+        m = int(np.argmax(self.run))
+        count = int((self.run >= STALL_ITERATIONS).sum())
+        others = f" and {count - 1} other member(s)" if count > 1 else ""
+        collapsed = self.discrete and self.entropy[m] < COLLAPSED_ENTROPY
+        what = (
+            f"policy collapsed (entropy {self.entropy[m]:.2g})"
+            if collapsed
+            else "policy gradient vanished"
+        )
+        return (
+            f"{what}: the policy gradient has been exactly 0 for the last {int(self.run[m])} "
+            f"iterations ({self.describe(m)}{others}), so the policy no longer learns; lower "
+            f"the learning rate or raise the entropy bonus"
+        )
 
 
 _ENV_HINT = (
@@ -577,6 +631,8 @@ def train(
             checkpoints.save(0, state, history.arrays())
     env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
+    stalls = StallTracker(members.size, trainer.env.discrete, which)
+    stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
     pending = chunk(state, test_inputs) if history.iterations < total else None
     try:
         while pending is not None:
@@ -608,6 +664,11 @@ def train(
                 )
             history.add_metrics(metrics)
             history.add_evaluation(done, test_returns)
+            stalls.add({k: v[:, :span] for k, v in metrics.items()})
+            stalled = stalls.warning()
+            if stalled is not None and not stalls.warned:
+                warnings.warn(stalled, PolicyStalledWarning, stacklevel=2)
+                stalls.warned = True
             rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
                 writer.log(
@@ -621,6 +682,8 @@ def train(
                 summary["test_return"] = float(np.mean(test_returns))
                 summary["env_steps"] = env_steps
                 summary["seconds"] = time.perf_counter() - start_time
+                if stalled is not None:
+                    summary["warning"] = stalled
                 progress_fn(done, summary)
     finally:
         if writer is not None:

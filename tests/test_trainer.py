@@ -1,10 +1,15 @@
 """The compiled training loop: compiles once, is deterministic, vmaps seeds, learns."""
 
+import io
+import re
+import warnings
+
 import jax
 import numpy as np
 import pytest
 
 from idb_jax import TrainConfig, Trainer, evaluate, train
+from idb_jax.normalization import Identity
 from tests.conftest import TINY_ENVS, tiny_config
 
 
@@ -97,3 +102,53 @@ def test_learning_smoke_a2c_beats_uniform_random_on_load_balance_2():
     random = result.heuristics["uniform_random"].mean()
     # returns are negative total completion times: 20 % less waiting than random is "clearly"
     assert learned > 0.8 * random and learned > 0.8 * untrained, (learned, random, untrained)
+    assert not result.metrics["policy_stalled"].any()  # learning is not a collapse
+
+
+@pytest.fixture(scope="module")
+def collapsing():
+    """A run on raw observations (normalize_observations=False) with a learning rate of 1e3,
+    which saturates the softmax within a few iterations: entropy and the policy gradient are
+    then exactly 0. One program for two tests: compiles are the cost on CI."""
+    from idb_jax.progress import Progress
+
+    cfg = tiny_config(
+        "grid_world_1d", normalize_observations=False, learning_rate=1e3, num_iterations=12,
+        eval_every=4,
+    )  # fmt: skip
+    lines = io.StringIO()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = train(cfg, progress_fn=Progress(cfg.num_iterations, "lines", lines))
+    return cfg, result, lines.getvalue(), caught
+
+
+def test_training_without_observation_normalization(collapsing):
+    """normalize_observations=False: the state holds no statistics (the policy and the
+    baselines see the raw observations), and training runs without NaN."""
+    cfg, result, _, _ = collapsing
+    stats = result.state.obs_stats  # what the policy and the baselines normalize with
+    assert isinstance(stats, Identity) and not jax.tree.leaves(stats)
+    assert isinstance(result.params[1], Identity)
+    assert not cfg.normalize_observations
+    for name, values in result.metrics.items():
+        assert np.all(np.isfinite(values)), name
+    assert np.all(np.isfinite(result.evaluations["test_return"]))
+
+
+def test_collapsed_policy(collapsing):
+    """The metric policy_stalled is 1 in every iteration whose policy gradient is exactly 0;
+    once that has lasted STALL_ITERATIONS, the progress line says so, and a
+    PolicyStalledWarning (once)."""
+    from idb_jax.trainer import STALL_ITERATIONS, PolicyStalledWarning
+
+    _, result, lines, caught = collapsing
+    stalled, grad_norm = result.metrics["policy_stalled"], result.metrics["grad_norm"]
+    np.testing.assert_array_equal(stalled, grad_norm == 0)
+    assert stalled[-STALL_ITERATIONS:].all()
+    assert result.metrics["entropy"][-1] == 0
+    last = lines.splitlines()[-1]
+    pattern = r"WARNING: policy collapsed \(entropy 0\): the policy gradient has been exactly 0 "
+    assert re.search(pattern + r"for the last \d+ iterations \(seed 0\)", last), last
+    warned = [w for w in caught if issubclass(w.category, PolicyStalledWarning)]
+    assert len(warned) == 1 and "policy collapsed" in str(warned[0].message)
