@@ -34,7 +34,8 @@ class RunOptions:
     """Write the config (after the flags) to this JSON file and exit without training."""
     resume: Path | None = None
     """Continue the run in this folder from its last checkpoint, with its config.json; the
-    only flag that may change is --num-iterations (to extend the run)."""
+    only flag that may change is --num-iterations (to extend the run; never below the
+    iterations it has done)."""
     run_dir: Path | None = None
     """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
     runs_root: Path = Path("runs")
@@ -143,7 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
     from idb_jax.progress import Progress
-    from idb_jax.runs import check_writable, default_run_dir, read_sweep, sweep_from_settings
+    from idb_jax.runs import (
+        check_resume,
+        check_writable,
+        default_run_dir,
+        read_sweep,
+        sweep_from_settings,
+    )
     from idb_jax.sharding import maybe_initialize_distributed
     from idb_jax.trainer import TrainingDiverged, check_sweep
 
@@ -159,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
             sweep = parse_sweep(run.sweep)
         check_sweep(cfg, sweep)  # the fields and values, before any work
         envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
+        if run.resume is not None:
+            check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
         check_writable(run_dir)
     except (ValueError, FileNotFoundError, PermissionError) as e:

@@ -66,6 +66,28 @@ def check_writable(path: Path) -> None:
         ) from None
 
 
+def check_resume(path: Path, num_iterations: int) -> int:
+    """The iterations the run in ``path`` has done (its latest checkpoint, which ``--resume``
+    continues from). A resume may keep ``num_iterations`` or raise it (to extend a finished
+    run), never lower it below what is done: config.json would then contradict the logs."""
+    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
+
+    checkpoints = Checkpointer(path / "checkpoints")
+    try:
+        done = checkpoints.latest()
+    finally:
+        checkpoints.close()
+    if done is None:
+        raise FileNotFoundError(f"cannot resume {path}: its checkpoints/ holds no checkpoint")
+    if num_iterations < done:
+        raise ValueError(
+            f"cannot resume {path} with num_iterations={num_iterations}: it has done {done} "
+            f"iterations (its latest checkpoint); give --num-iterations {done} or more (more "
+            f"extends the run), or start a new run"
+        )
+    return done
+
+
 class RunWriter:
     """Writes a run folder as training goes; ``tensorboard`` adds a TensorBoard log."""
 

@@ -555,6 +555,10 @@ def train(
             f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
         )
     check_sweep(cfg, sweep)  # before any JAX work
+    if resume:
+        from idb_jax.runs import check_resume
+
+        check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
     start_time = time.perf_counter()
     trainer = trainer or Trainer(cfg)
     members = make_sweep(cfg, sweep)

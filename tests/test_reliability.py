@@ -274,6 +274,33 @@ def test_every_env_parameter_type_checked():
     assert checked >= 100
 
 
+def tiny_checkpoint(run_dir: Path, cfg: TrainConfig, iteration: int) -> None:
+    """A run folder with config.json and a checkpoint at ``iteration`` (numpy only)."""
+    cfg.save(run_dir / "config.json")
+    checkpoints = Checkpointer(run_dir / "checkpoints")
+    checkpoints.save(iteration, {"x": np.zeros(2)}, {"eval_iteration": np.arange(2)})
+    checkpoints.close()
+
+
+def test_resume_fewer_iterations(tmp_path, capsys):
+    """A run that has done 6 iterations refuses --num-iterations 2 (config.json would say 2
+    while the logs hold 6), before any work, and leaves config.json as it was."""
+    run_dir = tmp_path / "r"
+    tiny_checkpoint(run_dir, tiny_config(num_iterations=6), 6)
+    before = (run_dir / "config.json").read_text()
+    with no_compilation():
+        assert cli.main(["--resume", str(run_dir), "--num-iterations", "2"]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*r with num_iterations=2: it has done 6 iterations "
+        r"\(its latest checkpoint\); give --num-iterations 6 or more \(more extends the run\), "
+        r"or start a new run",
+        one_line(capsys.readouterr().err),
+    )
+    with no_compilation(), pytest.raises(ValueError, match=r"it has done 6 iterations"):
+        train(tiny_config(num_iterations=5), run_dir=run_dir, resume=True)
+    assert (run_dir / "config.json").read_text() == before
+
+
 def test_nan_checkpoint_refused(tmp_path):
     """A state holding NaN or inf is never written as a checkpoint, and one on disk (from an
     older version) is never restored."""

@@ -172,6 +172,21 @@ def test_a_sweep_in_one_program_equals_separate_runs_of_each_setting(tmp_path):
     assert load_run(tmp_path / "s")["sweep"] == swept.sweep.settings
 
 
+def test_resume_more_iterations(finished_run, tmp_path, capsys):
+    """Extending a finished 4-iteration run to 6 with --resume --num-iterations (as
+    benchmarks/reproduce_paper_scale.py does) gives the config, logs and checkpoints of a run
+    made for 6 from the start."""
+    path, cfg, _ = finished_run
+    short = tmp_path / "short"
+    train(cfg.replace(num_iterations=4), run_dir=short)
+    assert TrainConfig.load(short / "config.json").num_iterations == 4
+    assert cli.main(["--resume", str(short), "--num-iterations", "6", "--progress", "none"]) == 0
+    assert TrainConfig.load(short / "config.json") == cfg
+    for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl"):
+        assert (short / name).read_text() == (path / name).read_text(), name
+    assert sorted(int(p.name) for p in (short / "checkpoints").iterdir()) == [4, 6]
+
+
 def test_sweeping_a_shape_field_is_refused_with_the_sweepable_list():
     with pytest.raises(ValueError, match="cannot sweep 'num_inputs'.*sweepable fields"):
         train(tiny_config(), sweep={"num_inputs": [2, 4]})
