@@ -14,6 +14,7 @@ prints the test reward of the learned policy next to the heuristics' on the same
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
-        check_writable(run_dir)
+        check_writable(run_dir)  # and its checkpoints/
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
@@ -187,17 +188,25 @@ def main(argv: list[str] | None = None) -> int:
             tensorboard=run.tensorboard,
             sweep=sweep,
         )
-    except (CheckpointMismatch, FileNotFoundError, ValueError, TrainingDiverged) as e:
+    except (
+        CheckpointMismatch,
+        FileNotFoundError,
+        PermissionError,
+        ValueError,
+        TrainingDiverged,
+    ) as e:
         progress.close()
         print(f"train.py: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         progress.close()
-        print(f"\ninterrupted; continue with: python train.py --resume {run_dir}", file=sys.stderr)
+        hint = shlex.join(["python", "train.py", "--resume", str(run_dir)])
+        print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
         return 130
     progress.close()
     print(report(cfg, result) if not sweep else sweep_report(cfg, result))
-    print(f"run folder: {run_dir} (plots: python -m idb_jax.plot {run_dir})")
+    plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])
+    print(f"run folder: {run_dir} (plots: {plots})")
     return 0
 
 

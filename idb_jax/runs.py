@@ -53,17 +53,20 @@ def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
 
 
 def check_writable(path: Path) -> None:
-    """Fail now, not after hours of training, when the run folder cannot be written."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        raise PermissionError(
-            f"cannot write the run folder {path}: {e.strerror or e}; choose a writable folder "
-            f"with --run-dir (or --runs-root)"
-        ) from None
+    """Fail now, not after hours of training, when the run folder or its ``checkpoints/``
+    cannot be written: one ``PermissionError`` line naming the folder."""
+    for folder in (path, path / "checkpoints"):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / ".write-test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as e:
+            which = "run folder" if folder == path else "run folder's checkpoints/ folder"
+            raise PermissionError(
+                f"cannot write the {which} {folder}: {e.strerror or e}; choose a writable "
+                f"folder with --run-dir (or --runs-root)"
+            ) from None
 
 
 def check_resume(path: Path, num_iterations: int) -> int:

@@ -560,7 +560,11 @@ def train(
 
         check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
     start_time = time.perf_counter()
-    trainer = trainer or Trainer(cfg)
+    trainer = trainer or Trainer(cfg)  # checks the environment's parameters
+    if run_dir is not None:
+        from idb_jax.runs import check_writable
+
+        check_writable(Path(run_dir))  # and its checkpoints/, before the program compiles
     members = make_sweep(cfg, sweep)
     placement = sharding.plan(cfg, devices, members.size)
     trainer.placement = placement

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import re
+import shlex
 import typing
 from pathlib import Path
 
@@ -18,8 +19,9 @@ from jax import monitoring
 import envs
 import envs.abr
 import envs.load_balance
+import idb_jax
 import train as cli
-from idb_jax import TrainConfig, train
+from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
 from idb_jax.config import field_types
 from idb_jax.runs import check_writable
@@ -203,8 +205,23 @@ def one_line(err: str) -> str:
     return lines[0]
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
-def test_unwritable_run_folder(tmp_path):
+def test_unwritable_run_folder(tmp_path, capsys):
+    """Also as root (CI): a run folder under a regular file cannot be created."""
+    write(tmp_path / "file", "x")
+    run_dir = tmp_path / "file" / "run"
+    with no_compilation():
+        assert cli.main(["--env", "grid_world_1d", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot write the run folder .*file/run: Not a directory; choose a "
+        r"writable folder with --run-dir \(or --runs-root\)",
+        one_line(capsys.readouterr().err),
+    )
+    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
+        check_writable(run_dir)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into a read-only folder")
+def test_unwritable_run_folder_read_only(tmp_path):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
@@ -212,11 +229,24 @@ def test_unwritable_run_folder(tmp_path):
         check_writable(locked / "run")
 
 
-def test_unwritable_run_folder_under_a_file(tmp_path):
-    """(Also as root:) a run folder whose parent is a file cannot be created."""
-    write(tmp_path / "file", "x")
-    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
-        check_writable(tmp_path / "file" / "run")
+def test_unwritable_checkpoints_folder(tmp_path, capsys):
+    """A run folder whose checkpoints/ cannot be written (here a file, so that it holds as
+    root too; a read-only folder takes the same path) fails in one line before any work, from
+    train.py and from train()."""
+    run_dir = tmp_path / "r"
+    write(run_dir / "checkpoints", "not a folder")
+    with no_compilation():
+        assert cli.main(["--env", "grid_world_1d", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot write the run folder's checkpoints/ folder .*r/checkpoints: "
+        r".*; choose a writable folder with --run-dir \(or --runs-root\)",
+        one_line(capsys.readouterr().err),
+    )
+    cfg = tiny_config("grid_world_1d")
+    trainer = Trainer(cfg)
+    with pytest.raises(PermissionError, match=r"cannot write the run folder's checkpoints/"):
+        train(cfg, trainer=trainer, run_dir=run_dir)
+    assert trainer.traces == 0  # the training program was never even traced
 
 
 def test_config_seed_not_a_number(tmp_path, capsys):
@@ -299,6 +329,21 @@ def test_resume_fewer_iterations(tmp_path, capsys):
     with no_compilation(), pytest.raises(ValueError, match=r"it has done 6 iterations"):
         train(tiny_config(num_iterations=5), run_dir=run_dir, resume=True)
     assert (run_dir / "config.json").read_text() == before
+
+
+def test_resume_hint_with_a_space(tmp_path, capsys, monkeypatch):
+    """Ctrl-C prints a --resume command that pastes back into a shell as it is."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(idb_jax, "train", interrupted)
+    run_dir = tmp_path / "my runs" / "it's here"
+    args = ["--env", "grid_world_1d", "--run-dir", str(run_dir), "--progress", "none"]
+    assert cli.main(args) == 130
+    hint = capsys.readouterr().err.strip().splitlines()[-1]
+    command = hint.removeprefix("interrupted; continue with: ")
+    assert shlex.split(command) == ["python", "train.py", "--resume", str(run_dir)]
 
 
 def test_nan_checkpoint_refused(tmp_path):
