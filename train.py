@@ -169,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
+        # A new run's folder is created here, atomically (its own, among runs started at once).
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
         check_writable(run_dir)  # and its checkpoints/
     except (ValueError, FileNotFoundError, PermissionError) as e:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import time
 from pathlib import Path
@@ -43,13 +44,29 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
+    """Create and return a new run folder ``ROOT/ENV-ALGO-BASELINE-DATE-TIME``. The folder is
+    made atomically (``mkdir`` without ``exist_ok``), and a name another run took first, even
+    in the same second, moves on to the next suffix (``-2``, ``-3``, ...): runs started
+    together by a sweep launcher each get their own folder."""
+    root = Path(root)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
-    suffix = 1
-    while path.exists():
-        suffix += 1
-        path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}-{suffix}"
-    return path
+    name = f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
+    suffixes = itertools.chain([""], (f"-{i}" for i in itertools.count(2)))
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for suffix in suffixes:
+            path = root / f"{name}{suffix}"
+            try:
+                path.mkdir()  # atomic: exactly one of the runs asking for this name gets it
+            except FileExistsError:
+                continue
+            return path
+    except OSError as e:
+        raise PermissionError(
+            f"cannot create a run folder in {root}: {e.strerror or e}; choose a writable "
+            f"folder with --runs-root (or --run-dir)"
+        ) from None
+    raise AssertionError("unreachable: the suffixes never end")
 
 
 def check_writable(path: Path) -> None:
