@@ -1,5 +1,6 @@
-"""Crash safety: a run killed with SIGKILL mid-run resumes from its last checkpoint and ends
-with the metrics of an uninterrupted run."""
+"""Crash safety: a run killed with SIGKILL mid-run, right after a checkpoint or in the middle of
+writing one, resumes from its last complete checkpoint and ends with the logs of an
+uninterrupted run."""
 
 import json
 import os
@@ -8,18 +9,36 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from idb_jax import train
 from idb_jax.checkpoint import Checkpointer
 from tests.conftest import TINY_ENVS, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 EVAL_EVERY, ITERATIONS = 3, 60
+KILL_AT = 4 * EVAL_EVERY
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+# train.py, killed by itself in the middle of writing the checkpoint of iteration KILL_AT: its
+# arrays and metadata are on disk in orbax's temporary folder, which is about to be renamed
+# into place (the commit).
+KILL_DURING_WRITE = """
+import os, signal, sys
+step, real_rename = sys.argv[1], os.rename
+def rename(src, dst, *args, **kwargs):
+    if os.path.basename(os.fspath(dst)) == step and os.fspath(src).endswith("checkpoint-tmp"):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real_rename(src, dst, *args, **kwargs)
+os.rename = rename
+sys.argv = ["train.py", *sys.argv[2:]]
+import train
+sys.exit(train.main())
+"""
 
 
 def cli_args(run_dir: Path) -> list[str]:
     return [
-        sys.executable,
-        "train.py",
         "--env", "load_balance_2",
         "--env-kwargs", json.dumps(TINY_ENVS["load_balance_2"]),
         "--num-iterations", str(ITERATIONS),
@@ -36,34 +55,61 @@ def cli_args(run_dir: Path) -> list[str]:
     ]  # fmt: skip
 
 
-def test_sigkill_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    run_dir = tmp_path / "killed"
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    """The same run, uninterrupted (in this process; it also fills the compilation cache the
+    subprocesses read)."""
+    path = tmp_path_factory.mktemp("crash") / "uninterrupted"
+    train(tiny_config(num_iterations=ITERATIONS, eval_every=EVAL_EVERY), run_dir=path)
+    return path
+
+
+def kill_after_a_checkpoint(run_dir: Path) -> int:
+    """Start the run and SIGKILL it once it has announced a few evaluations (each is
+    announced after its checkpoint); returns the last iteration announced."""
     proc = subprocess.Popen(
-        cli_args(run_dir), cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-        text=True,
+        [sys.executable, "train.py", *cli_args(run_dir)], cwd=ROOT, env=ENV,
+        stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
     )  # fmt: skip
     seen = 0
     for line in proc.stderr:  # progress lines, one per evaluation, after its checkpoint
         if line.startswith("iteration"):
             seen = int(line.split()[1].split("/")[0])
-            if seen >= 4 * EVAL_EVERY:
+            if seen >= KILL_AT:
                 break
     assert proc.poll() is None, "the run ended before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    return seen
+
+
+def kill_during_a_checkpoint_write(run_dir: Path) -> int:
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_DURING_WRITE, str(KILL_AT), *cli_args(run_dir)], cwd=ROOT,
+        env=ENV, capture_output=True, text=True,
+    )  # fmt: skip
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    torn = [p.name for p in (run_dir / "checkpoints").iterdir() if "tmp" in p.name]
+    assert torn and torn[0].startswith(f"{KILL_AT}."), torn  # the write was cut short
+    return KILL_AT - EVAL_EVERY  # the last complete checkpoint
+
+
+@pytest.mark.parametrize(
+    "kill", [kill_after_a_checkpoint, kill_during_a_checkpoint_write],
+    ids=["after-a-checkpoint", "during-a-checkpoint-write"],
+)  # fmt: skip
+def test_sigkill_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path, uninterrupted, kill):
+    run_dir = tmp_path / "killed"
+    announced = kill(run_dir)
     checkpoints = Checkpointer(run_dir / "checkpoints")
     latest = checkpoints.latest()
     checkpoints.close()
-    assert seen <= latest < ITERATIONS  # nothing checkpointed before the kill was lost
+    assert announced <= latest < ITERATIONS  # nothing checkpointed before the kill was lost
 
     resumed = subprocess.run(
         [sys.executable, "train.py", "--resume", str(run_dir), "--progress", "none"],
-        cwd=ROOT, env=env, capture_output=True, text=True,
+        cwd=ROOT, env=ENV, capture_output=True, text=True,
     )  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-
-    cfg = tiny_config(num_iterations=ITERATIONS, eval_every=EVAL_EVERY)
-    train(cfg, run_dir=tmp_path / "uninterrupted")
     for name in ("metrics.jsonl", "evaluations.jsonl", "metrics.csv"):
-        assert (run_dir / name).read_text() == (tmp_path / "uninterrupted" / name).read_text()
+        assert (run_dir / name).read_text() == (uninterrupted / name).read_text(), name

@@ -4,6 +4,7 @@ sharding over devices."""
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ import pytest
 
 import train as cli
 from idb_jax import TrainConfig, Trainer, train
-from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.runs import load_run, read_jsonl
 from idb_jax.trainer import TrainingDiverged
 from tests.conftest import tiny_config
@@ -131,16 +132,26 @@ def test_nan_during_training(tmp_path, poisoned, pattern, last_good):
 
 def test_cli_saves_a_config_and_runs_from_it_with_overrides(tmp_path, capsys):
     file = tmp_path / "c.json"
-    args = ["--env", "load_balance_2", "--env-kwargs", '{"num_jobs": 24}', "--baseline", "group"]
-    assert cli.main([*args, "--num-iterations", "2", "--save-config", str(file)]) == 0
+    # tiny_config("load_balance_2", baseline="lstm", num_iterations=2) as flags: the same
+    # program as test_trainer's, so the session's compilation cache has it.
+    args = [
+        "--env", "load_balance_2", "--env-kwargs", '{"num_jobs": 24}', "--baseline", "lstm",
+        "--num-iterations", "2", "--eval-every", "2", "--num-inputs", "2",
+        "--rollouts-per-input", "2", "--num-test-inputs", "4", "--num-value-networks", "3",
+        "--hidden-sizes", "16", "8", "--lstm-size", "8", "--inner-sample-steps", "8",
+    ]  # fmt: skip
+    assert cli.main([*args, "--save-config", str(file)]) == 0
     cfg, run = cli.parse(["--config", str(file), "--seed", "3"])
-    assert (cfg.env, cfg.baseline, cfg.seed, cfg.env_kwargs) == (
-        "load_balance_2",
-        "group",
-        3,
-        {"num_jobs": 24},
-    )
+    assert cfg == tiny_config(baseline="lstm", num_iterations=2, eval_every=2, seed=3)
     assert run.config == file
+    capsys.readouterr()
+    run_dir = tmp_path / "run"
+    overrides = ["--seed", "3", "--run-dir", str(run_dir), "--progress", "none"]
+    assert cli.main(["--config", str(file), *overrides]) == 0  # it trains
+    assert "test reward on 4 unseen input sequences of load_balance_2" in capsys.readouterr().out
+    assert TrainConfig.load(run_dir / "config.json") == cfg
+    assert [r["iteration"] for r in read_jsonl(run_dir / "metrics.jsonl")] == [1, 2]
+    assert [e["iteration"] for e in read_jsonl(run_dir / "evaluations.jsonl")] == [0, 2]
 
 
 def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
@@ -159,17 +170,47 @@ def test_cli_bad_values_fail_before_any_work(tmp_path, capsys):
     assert "JSON object" in capsys.readouterr().err
 
 
-def test_a_sweep_in_one_program_equals_separate_runs_of_each_setting(tmp_path):
+@pytest.fixture(scope="module")
+def swept_run(tmp_path_factory):
+    """A sweep of two learning rates x two seeds, written to a run folder (4 iterations)."""
+    path = tmp_path_factory.mktemp("sweep") / "s"
     cfg = tiny_config(num_seeds=2, num_iterations=4)
-    swept = train(cfg, sweep={"learning_rate": [1e-3, 1e-2]}, run_dir=tmp_path / "s")
+    return path, cfg, train(cfg, sweep={"learning_rate": [1e-3, 1e-2]}, run_dir=path)
+
+
+def test_a_sweep_in_one_program_equals_separate_runs_of_each_setting(swept_run):
+    path, cfg, swept = swept_run
     assert [s["learning_rate"] for s in swept.sweep.settings] == [1e-3, 1e-2]
     assert swept.metrics["train_return"].shape == (4, 4)  # settings x seeds, iterations
     alone = train(cfg.replace(learning_rate=1e-2))  # the second setting, on its own
     for k, v in alone.metrics.items():
         np.testing.assert_allclose(swept.metrics[k][2:], v, rtol=1e-5, err_msg=k)
-    rows = read_jsonl(tmp_path / "s" / "metrics.jsonl")
+    rows = read_jsonl(path / "metrics.jsonl")
     assert [(r["iteration"], r["setting"]) for r in rows[:3]] == [(1, 0), (1, 1), (2, 0)]
-    assert load_run(tmp_path / "s")["sweep"] == swept.sweep.settings
+    assert load_run(path)["sweep"] == swept.sweep.settings
+
+
+def copy_run(path: Path, to: Path, drop_checkpoints: tuple[int, ...] = ()) -> Path:
+    """A copy of a run folder without some of its checkpoints, as a run killed earlier."""
+    shutil.copytree(path, to)
+    for step in drop_checkpoints:
+        shutil.rmtree(to / "checkpoints" / str(step))
+    return to
+
+
+def test_resume_a_sweep(swept_run, tmp_path):
+    """A sweep resumed from an earlier checkpoint (through train.py, which reads its settings
+    from sweep.json) ends with the logs of the uninterrupted sweep."""
+    path, cfg, swept = swept_run
+    copy = copy_run(path, tmp_path / "copy", drop_checkpoints=(4,))
+    assert cli.main(["--resume", str(copy), "--progress", "none"]) == 0
+    for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl", "sweep.json"):
+        assert (copy / name).read_text() == (path / name).read_text(), name
+    resumed = train(cfg, sweep={"learning_rate": [1e-3, 1e-2]}, run_dir=copy, resume=True)
+    for k, v in swept.metrics.items():
+        np.testing.assert_array_equal(resumed.metrics[k], v, err_msg=k)
+    with pytest.raises(ValueError, match=r"resume it with the same sweep"):
+        train(cfg, sweep={"learning_rate": [1e-3, 3e-3]}, run_dir=copy, resume=True)
 
 
 def test_resume_more_iterations(finished_run, tmp_path, capsys):
@@ -185,6 +226,31 @@ def test_resume_more_iterations(finished_run, tmp_path, capsys):
     for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl"):
         assert (short / name).read_text() == (path / name).read_text(), name
     assert sorted(int(p.name) for p in (short / "checkpoints").iterdir()) == [4, 6]
+
+
+def test_checkpoint_every_2(finished_run, tmp_path, monkeypatch):
+    """checkpoint_every=2 saves every second evaluation and the last iteration; a run killed
+    after logging past its last checkpoint resumes from it (cutting the logs back) and ends
+    with the logs of the uninterrupted run."""
+    path, cfg, result = finished_run
+    saved = []
+    save = Checkpointer.save
+    monkeypatch.setattr(
+        Checkpointer, "save", lambda self, i, *a: saved.append(i) or save(self, i, *a)
+    )
+    run_dir = tmp_path / "every2"
+    train(cfg, run_dir=run_dir, checkpoint_every=2)
+    assert saved == [0, 4, 6]  # iteration 0, then every second evaluation (of 2, 4, 6), the last
+    for name in ("metrics.jsonl", "evaluations.jsonl"):
+        assert (run_dir / name).read_text() == (path / name).read_text(), name
+    killed = copy_run(run_dir, tmp_path / "killed", drop_checkpoints=(6,))  # logs hold 6
+    saved.clear()
+    resumed = train(cfg, run_dir=killed, resume=True, checkpoint_every=2)
+    assert saved == [6]
+    for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl"):
+        assert (killed / name).read_text() == (path / name).read_text(), name
+    for k, v in result.metrics.items():
+        np.testing.assert_array_equal(resumed.metrics[k], v, err_msg=k)
 
 
 def test_sweeping_a_shape_field_is_refused_with_the_sweepable_list():
