@@ -91,14 +91,18 @@ class Checkpointer:
 
     def save(self, iteration: int, state: Any, history: dict[str, np.ndarray]) -> None:
         """Write a checkpoint; refuses (``NonFiniteCheckpoint``) one that holds NaN or inf."""
-        bad = first_nonfinite(state)
-        bad = f"state {bad}" if bad else first_nonfinite(dict(history))
+        item = {"state": _flatten_state(state), "history": dict(history)}  # on the host
+        bad = first_nonfinite(item)
         if bad:
+            part, key = bad.removeprefix("['").removesuffix("']").split("']['", 1)
+            if part == "state":  # name the leaf of the state, not its index
+                path = jax.tree_util.tree_flatten_with_path(state)[0][int(key)][0]
+                key = jax.tree_util.keystr(path).lstrip(".")
+            bad = f"{part} {key}"
             raise NonFiniteCheckpoint(
                 f"refusing to checkpoint iteration {iteration} in {self.folder}: {bad} holds "
                 f"NaN or inf, and a checkpoint must be a good state to resume from"
             )
-        item = {"state": _flatten_state(state), "history": dict(history)}
         self.manager.save(iteration, args=ocp.args.StandardSave(item), force=True)
         self.manager.wait_until_finished()
 
