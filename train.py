@@ -14,6 +14,7 @@ prints the test reward of the learned policy next to the heuristics' on the same
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,8 @@ class RunOptions:
     """Write the config (after the flags) to this JSON file and exit without training."""
     resume: Path | None = None
     """Continue the run in this folder from its last checkpoint, with its config.json; the
-    only flag that may change is --num-iterations (to extend the run)."""
+    only flag that may change is --num-iterations (to extend the run; never below the
+    iterations it has done)."""
     run_dir: Path | None = None
     """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
     runs_root: Path = Path("runs")
@@ -143,7 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
     from idb_jax.progress import Progress
-    from idb_jax.runs import check_writable, default_run_dir, read_sweep, sweep_from_settings
+    from idb_jax.runs import (
+        check_resume,
+        check_writable,
+        default_run_dir,
+        read_sweep,
+        sweep_from_settings,
+    )
     from idb_jax.sharding import maybe_initialize_distributed
     from idb_jax.trainer import TrainingDiverged, check_sweep
 
@@ -159,8 +167,11 @@ def main(argv: list[str] | None = None) -> int:
             sweep = parse_sweep(run.sweep)
         check_sweep(cfg, sweep)  # the fields and values, before any work
         envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
+        if run.resume is not None:
+            check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
+        # A new run's folder is created here, atomically (its own, among runs started at once).
         run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
-        check_writable(run_dir)
+        check_writable(run_dir)  # and its checkpoints/
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
@@ -178,17 +189,25 @@ def main(argv: list[str] | None = None) -> int:
             tensorboard=run.tensorboard,
             sweep=sweep,
         )
-    except (CheckpointMismatch, FileNotFoundError, ValueError, TrainingDiverged) as e:
+    except (
+        CheckpointMismatch,
+        FileNotFoundError,
+        PermissionError,
+        ValueError,
+        TrainingDiverged,
+    ) as e:
         progress.close()
         print(f"train.py: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         progress.close()
-        print(f"\ninterrupted; continue with: python train.py --resume {run_dir}", file=sys.stderr)
+        hint = shlex.join(["python", "train.py", "--resume", str(run_dir)])
+        print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
         return 130
     progress.close()
     print(report(cfg, result) if not sweep else sweep_report(cfg, result))
-    print(f"run folder: {run_dir} (plots: python -m idb_jax.plot {run_dir})")
+    plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])
+    print(f"run folder: {run_dir} (plots: {plots})")
     return 0
 
 

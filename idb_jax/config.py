@@ -13,14 +13,18 @@ The dataclass is also the command line of ``train.py`` (tyro): each field's comm
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tyro
+
+from envs.typecheck import check as check_type
 
 
 def _json_dict(args: list[str]) -> dict[str, Any]:
@@ -188,6 +192,8 @@ class TrainConfig:
     for the rest."""
 
     def __post_init__(self) -> None:
+        for name, value in conform_fields(self).items():
+            object.__setattr__(self, name, value)  # e.g. a JSON list as the declared tuple
         validate(self)
 
     @property
@@ -213,11 +219,7 @@ class TrainConfig:
                 f"unknown TrainConfig field(s) {', '.join(unknown)}; the fields are: "
                 f"{', '.join(sorted(names))}"
             )
-        values = dict(values)
-        for name in ("hidden_sizes", "lstm_future_decays"):
-            if isinstance(values.get(name), list):
-                values[name] = tuple(values[name])
-        return cls(**values)
+        return cls(**values)  # each value checked against its annotation in __post_init__
 
     def save(self, path: str | Path) -> Path:
         """Write the config as JSON, atomically (a crash never leaves half a file)."""
@@ -234,7 +236,10 @@ class TrainConfig:
             raise ValueError(f"config file {path} is not valid JSON: {e}") from None
         if not isinstance(values, dict):
             raise ValueError(f"config file {path} must hold a JSON object of TrainConfig fields")
-        return cls.from_dict(values)
+        try:
+            return cls.from_dict(values)
+        except ValueError as e:
+            raise ValueError(f"config file {path}: {e}") from None
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """``{field: (self's value, other's value)}`` for the fields that differ."""
@@ -275,8 +280,31 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
+@functools.cache
+def field_types() -> dict[str, Any]:
+    """``TrainConfig``'s fields and their annotations (resolved; ``Annotated`` extras off)."""
+    hints = typing.get_type_hints(TrainConfig)
+    return {f.name: hints[f.name] for f in dataclasses.fields(TrainConfig)}
+
+
+def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
+    """Check every field against its annotation (``envs.typecheck``: Literal choices, bool vs
+    int, numbers in strings, lists of ints, ``X | None``, floats finite in float32); returns the
+    fields whose value must be stored in its declared type (an int for a float, a list for a
+    tuple). Raises one ``ValueError`` line naming the field, what it allows and the value."""
+    changed = {}
+    for name, hint in field_types().items():
+        value = getattr(cfg, name)
+        conformed = check_type("", name, value, hint)
+        if type(conformed) is not type(value) or conformed != value:
+            changed[name] = conformed
+    return changed
+
+
 def validate(cfg: TrainConfig) -> None:
-    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work."""
+    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work. The types
+    are checked first (``conform_fields``), so the checks below compare numbers with numbers."""
+    conform_fields(cfg)
     import envs  # the registry only; environments import lazily
     from idb_jax.algos import REGISTRY as ALGOS
     from idb_jax.baselines import REGISTRY as BASELINES
@@ -330,6 +358,11 @@ def validate(cfg: TrainConfig) -> None:
     _check(
         cfg.reward_scale is None or cfg.reward_scale > 0,
         f"reward_scale must be > 0 (or None for the env's hint), got {cfg.reward_scale}",
+    )
+    _check(
+        cfg.max_grad_norm is None or cfg.max_grad_norm > 0,
+        f"max_grad_norm must be > 0 or None (no clipping), got {cfg.max_grad_norm}: 0 would "
+        f"freeze the policy and a negative norm flip the gradient",
     )
     _check(
         len(cfg.hidden_sizes) >= 1 and all(h >= 1 for h in cfg.hidden_sizes),

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import time
 from pathlib import Path
@@ -43,27 +44,68 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
+    """Create and return a new run folder ``ROOT/ENV-ALGO-BASELINE-DATE-TIME``. The folder is
+    made atomically (``mkdir`` without ``exist_ok``), and a name another run took first, even
+    in the same second, moves on to the next suffix (``-2``, ``-3``, ...): runs started
+    together by a sweep launcher each get their own folder."""
+    root = Path(root)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
-    suffix = 1
-    while path.exists():
-        suffix += 1
-        path = Path(root) / f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}-{suffix}"
-    return path
+    name = f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
+    suffixes = itertools.chain([""], (f"-{i}" for i in itertools.count(2)))
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for suffix in suffixes:
+            path = root / f"{name}{suffix}"
+            try:
+                path.mkdir()  # atomic: exactly one of the runs asking for this name gets it
+            except FileExistsError:
+                continue
+            return path
+    except OSError as e:
+        raise PermissionError(
+            f"cannot create a run folder in {root}: {e.strerror or e}; choose a writable "
+            f"folder with --runs-root (or --run-dir)"
+        ) from None
+    raise AssertionError("unreachable: the suffixes never end")
 
 
 def check_writable(path: Path) -> None:
-    """Fail now, not after hours of training, when the run folder cannot be written."""
+    """Fail now, not after hours of training, when the run folder or its ``checkpoints/``
+    cannot be written: one ``PermissionError`` line naming the folder."""
+    for folder in (path, path / "checkpoints"):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / ".write-test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as e:
+            which = "run folder" if folder == path else "run folder's checkpoints/ folder"
+            raise PermissionError(
+                f"cannot write the {which} {folder}: {e.strerror or e}; choose a writable "
+                f"folder with --run-dir (or --runs-root)"
+            ) from None
+
+
+def check_resume(path: Path, num_iterations: int) -> int:
+    """The iterations the run in ``path`` has done (its latest checkpoint, which ``--resume``
+    continues from). A resume may keep ``num_iterations`` or raise it (to extend a finished
+    run), never lower it below what is done: config.json would then contradict the logs."""
+    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
+
+    checkpoints = Checkpointer(path / "checkpoints")
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        raise PermissionError(
-            f"cannot write the run folder {path}: {e.strerror or e}; choose a writable folder "
-            f"with --run-dir (or --runs-root)"
-        ) from None
+        done = checkpoints.latest()
+    finally:
+        checkpoints.close()
+    if done is None:
+        raise FileNotFoundError(f"cannot resume {path}: its checkpoints/ holds no checkpoint")
+    if num_iterations < done:
+        raise ValueError(
+            f"cannot resume {path} with num_iterations={num_iterations}: it has done {done} "
+            f"iterations (its latest checkpoint); give --num-iterations {done} or more (more "
+            f"extends the run), or start a new run"
+        )
+    return done
 
 
 class RunWriter:
@@ -152,7 +194,9 @@ class RunWriter:
 
 def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n")
+    # A run resumed from an older version keeps its columns (a metric added since is in the
+    # JSON lines only).
+    writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
     writer.writeheader()
     writer.writerows(rows)
     return out.getvalue()

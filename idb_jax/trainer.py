@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import functools
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -238,6 +239,11 @@ class Trainer:
             **algo_metrics,
             **base_metrics,
         }
+        if "grad_norm" in algo_metrics:
+            # Exactly zero: no step of any algorithm can move the policy (a saturated softmax
+            # after too large a learning rate gives this from one iteration to the next); a
+            # small but nonzero norm is ordinary convergence and is not flagged.
+            metrics["policy_stalled"] = (algo_metrics["grad_norm"] == 0).astype(jnp.float32)
         return new_state, metrics
 
     # --- evaluation -------------------------------------------------------------------------
@@ -296,6 +302,60 @@ def finite_parts(state: TrainState) -> dict[str, jax.Array]:
 
 class TrainingDiverged(FloatingPointError):
     """A metric or a learned parameter became NaN or infinite."""
+
+
+class PolicyStalledWarning(RuntimeWarning):
+    """The policy gradient has been exactly zero for ``STALL_ITERATIONS`` iterations in a row:
+    the policy no longer learns (collapsed to a deterministic policy, or dead gradients)."""
+
+
+STALL_ITERATIONS = 5  # consecutive iterations of policy_stalled before the warning
+COLLAPSED_ENTROPY = 1e-3  # nats per step: below it (discrete actions), "collapsed"
+
+
+class StallTracker:
+    """Per member, how many iterations in a row (up to now) the metric ``policy_stalled``
+    was 1; ``warning()`` describes the worst member once that reaches ``STALL_ITERATIONS``."""
+
+    def __init__(self, members: int, discrete: bool, describe: Callable[[int], str]):
+        self.run = np.zeros(members, np.int64)
+        self.entropy = np.full(members, np.nan)
+        self.discrete, self.describe = discrete, describe
+        self.warned = False
+
+    def add(self, metrics: dict[str, np.ndarray]) -> None:
+        """``metrics``: ``[members, iterations]`` arrays of consecutive iterations."""
+        stalled = metrics.get("policy_stalled")
+        if stalled is None:
+            return
+        for i in range(stalled.shape[1]):
+            self.run = np.where(stalled[:, i] > 0, self.run + 1, 0)
+        if "entropy" in metrics:
+            self.entropy = metrics["entropy"][:, -1]
+
+    def warning(self) -> str | None:
+        if self.run.max(initial=0) < STALL_ITERATIONS:
+            return None
+        m = int(np.argmax(self.run))
+        count = int((self.run >= STALL_ITERATIONS).sum())
+        others = f" and {count - 1} other member(s)" if count > 1 else ""
+        collapsed = self.discrete and self.entropy[m] < COLLAPSED_ENTROPY
+        what = (
+            f"policy collapsed (entropy {self.entropy[m]:.2g})"
+            if collapsed
+            else "policy gradient vanished"
+        )
+        return (
+            f"{what}: the policy gradient has been exactly 0 for the last {int(self.run[m])} "
+            f"iterations ({self.describe(m)}{others}), so the policy no longer learns; lower "
+            f"the learning rate or raise the entropy bonus"
+        )
+
+
+_ENV_HINT = (
+    "The environment's observations or rewards are NaN or overflow float32 before any "
+    "learning: check env_kwargs (e.g. a size or scale near float32's limit) and the inputs"
+)
 
 
 class TrainResult(NamedTuple):
@@ -438,6 +498,17 @@ def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) ->
     return min(bad) if bad else None
 
 
+def _finite_members(tree: Any, members: int) -> np.ndarray:
+    """``[members]``: whether each member's floating-point values in ``tree`` (leaves with a
+    leading member axis, already on the host) are all finite."""
+    ok = np.ones(members, bool)
+    for leaf in jax.tree.leaves(tree):
+        value = np.asarray(leaf)
+        if np.issubdtype(value.dtype, np.inexact):
+            ok &= np.isfinite(value.reshape(members, -1)).all(1)
+    return ok
+
+
 def _chunk_rows(
     metrics: dict[str, np.ndarray],
     first: int,
@@ -503,14 +574,30 @@ def train(
             f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
         )
     check_sweep(cfg, sweep)  # before any JAX work
+    if resume:
+        from idb_jax.runs import check_resume
+
+        check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
     start_time = time.perf_counter()
-    trainer = trainer or Trainer(cfg)
+    trainer = trainer or Trainer(cfg)  # checks the environment's parameters
+    if run_dir is not None:
+        from idb_jax.runs import check_writable
+
+        check_writable(Path(run_dir))  # and its checkpoints/, before the program compiles
     members = make_sweep(cfg, sweep)
     placement = sharding.plan(cfg, devices, members.size)
     trainer.placement = placement
 
     def member(values: dict[str, jax.Array]) -> Trainer:
         return trainer.with_swept(values) if values else trainer
+
+    def which(index: int) -> str:
+        """Member ``index`` in words: its seed (and sweep setting)."""
+        setting = members.settings[index // cfg.num_seeds]
+        return f"seed {cfg.seed + index % cfg.num_seeds}" + (f", {setting}" if setting else "")
+
+    # On several hosts the seed axis spans processes: gather it everywhere to log it.
+    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
 
     writer = checkpoints = None
     if run_dir is not None:
@@ -531,9 +618,24 @@ def train(
     else:
         state = placement.place_state(jax.jit(init)(values, members.keys))
         history = History()
+        # The initial state (its observation statistics come from a batch of the untrained
+        # policy) and the first test below are checked like every chunk, before anything is
+        # written: a NaN at iteration 0 must not become the "last good" checkpoint.
+        parts = fetch({k: getattr(state, k) for k in STATE_PARTS})
+        ok = {k: _finite_members(v, members.size)[:, None] for k, v in parts.items()}
+        bad = _first_bad({}, ok)
+        if bad is not None:
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(bad[1])}), before any update: the "
+                f"initial {bad[2]} is NaN or infinite. {_ENV_HINT}"
+            )
     heuristics = evaluate_heuristics(trainer, test_inputs)
-    if writer is not None:
-        writer.start(heuristics, history.iterations if resume else None)
+    for name, returns in heuristics.items():
+        if not np.all(np.isfinite(returns)):
+            raise TrainingDiverged(
+                f"the heuristic {name!r} scores NaN or infinite test returns on {cfg.env}, so "
+                f"the environment itself is not finite. {_ENV_HINT}"
+            )
 
     chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
     chunk = functools.partial(chunk, values)
@@ -541,15 +643,24 @@ def train(
         first_test = jax.jit(
             jax.vmap(lambda v, s, z: member(v).evaluate(s, z), in_axes=(0, 0, None))
         )(values, state, test_inputs)
-        history.add_evaluation(0, np.asarray(first_test))
-        if writer is not None:
+        first_test = np.asarray(fetch(first_test))
+        ok = _finite_members(first_test, members.size)
+        if not ok.all():
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(int(np.argmin(ok)))}), before any "
+                f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
+            )
+        history.add_evaluation(0, first_test)
+    if writer is not None:
+        writer.start(heuristics, history.iterations if resume else None)
+        if not resume:
             writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
             checkpoints.save(0, state, history.arrays())
     env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
+    stalls = StallTracker(members.size, trainer.env.discrete, which)
+    stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
     pending = chunk(state, test_inputs) if history.iterations < total else None
-    # On several hosts the seed axis spans processes: gather it everywhere to log it.
-    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
     try:
         while pending is not None:
             new_state, metrics, test_returns, finite = pending
@@ -559,27 +670,32 @@ def train(
             # so the device never waits for the host.
             pending = chunk(new_state, test_inputs) if done < total else None
             metrics, test_returns, finite = fetch((metrics, test_returns, finite))
-            bad = _first_bad(
-                {k: v[:, : done - first] for k, v in metrics.items()},
-                {k: v[:, : done - first] for k, v in finite.items()},
+            span = done - first
+            finite = {k: v[:, :span] for k, v in finite.items()}
+            tested = _finite_members(test_returns, members.size)[:, None]  # after the chunk
+            finite["test_return"] = np.concatenate(
+                [np.ones((members.size, span - 1), bool), tested], axis=1
             )
+            bad = _first_bad({k: v[:, :span] for k, v in metrics.items()}, finite)
             if bad is not None:
                 offset, index, quantity = bad
-                seed = cfg.seed + index % cfg.num_seeds
-                setting = members.settings[index // cfg.num_seeds]
-                which = f"seed {seed}" + (f", {setting}" if setting else "")
                 where = ""
                 if checkpoints is not None:
                     if checkpoints.latest() != first:
                         checkpoints.save(first, state, history.arrays())
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
                 raise TrainingDiverged(
-                    f"training diverged at iteration {first + offset + 1} ({which}): "
+                    f"training diverged at iteration {first + offset + 1} ({which(index)}): "
                     f"{quantity} became NaN or infinite{where}. Lower the "
                     f"learning rates, set max_grad_norm, or check the inputs for NaN"
                 )
             history.add_metrics(metrics)
             history.add_evaluation(done, test_returns)
+            stalls.add({k: v[:, :span] for k, v in metrics.items()})
+            stalled = stalls.warning()
+            if stalled is not None and not stalls.warned:
+                warnings.warn(stalled, PolicyStalledWarning, stacklevel=2)
+                stalls.warned = True
             rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
                 writer.log(
@@ -593,6 +709,8 @@ def train(
                 summary["test_return"] = float(np.mean(test_returns))
                 summary["env_steps"] = env_steps
                 summary["seconds"] = time.perf_counter() - start_time
+                if stalled is not None:
+                    summary["warning"] = stalled
                 progress_fn(done, summary)
     finally:
         if writer is not None:

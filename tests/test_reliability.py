@@ -2,23 +2,31 @@
 problem and what is allowed, and it comes before any long work (no XLA compilation has
 started when it is raised)."""
 
+import ast
 import contextlib
 import json
+import math
 import os
 import re
+import shlex
+import typing
 from pathlib import Path
 
+import numpy as np
 import pytest
 from jax import monitoring
 
 import envs
 import envs.abr
 import envs.load_balance
+import idb_jax
 import train as cli
-from idb_jax import TrainConfig, train
-from idb_jax.checkpoint import CheckpointMismatch
+from idb_jax import TrainConfig, Trainer, train
+from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
+from idb_jax.config import field_types
 from idb_jax.runs import check_writable
-from tests.conftest import tiny_config
+from idb_jax.trainer import TrainingDiverged
+from tests.conftest import TINY_ENVS, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPILES = []
@@ -44,6 +52,10 @@ def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
     return path
+
+
+def config_file(p: Path, **fields) -> TrainConfig:
+    return TrainConfig.load(write(p / "c.json", json.dumps(fields)))
 
 
 def abr_with_traces(tmp_path, files: dict[str, str] | None):
@@ -112,6 +124,42 @@ CASES = [
     ("resume-without-checkpoints",
      lambda p: train(tiny_config(), run_dir=p / "empty", resume=True), FileNotFoundError,
      r"cannot resume .*empty: it has no checkpoints/ folder"),
+    # Types, checked against each field's annotation (issue 17, item 1).
+    ("config-bool-as-string", lambda p: config_file(p, normalize_observations="false"),
+     ValueError, r"c.json: normalize_observations must be true or false, got the string "
+     r"'false' \(write false without quotes\)$"),
+    ("config-unknown-choice", lambda p: config_file(p, eval_mode="best"), ValueError,
+     r"c.json: eval_mode must be one of 'sample', 'greedy', got 'best' \(str\)$"),
+    ("config-bool-for-int", lambda p: config_file(p, num_iterations=True), ValueError,
+     r"c.json: num_iterations must be an integer, got True \(bool\)$"),
+    ("config-number-as-string", lambda p: config_file(p, gamma="0.9"), ValueError,
+     r"c.json: gamma must be a finite number that fits float32 \(\|x\| <= 3.403e\+38\), "
+     r"got the string '0.9' \(write 0.9 without quotes\)$"),
+    ("config-list-of-ints", lambda p: config_file(p, hidden_sizes=[16, "8"]), ValueError,
+     r"hidden_sizes must be a list of integers, got \[16, '8'\] \(list\)$"),
+    ("wrong-type-in-python", lambda p: TrainConfig(num_seeds=2.0), ValueError,
+     r"^num_seeds must be an integer, got 2.0 \(float\)$"),
+    ("optional-field-wrong-type", lambda p: TrainConfig(inner_sample_steps="all"), ValueError,
+     r"^inner_sample_steps must be an integer or None \(null in JSON\), got 'all' \(str\)$"),
+    ("env-kwargs-bool-for-int", lambda p: envs.make("load_balance", num_jobs=True), ValueError,
+     r"^load_balance parameter num_jobs must be an integer, got True \(bool\)$"),
+    # Numbers the host can refuse before compiling (items 2 and 3).
+    ("infinite-learning-rate", lambda p: TrainConfig(learning_rate=math.inf), ValueError,
+     r"^learning_rate must be a finite number that fits float32 .*, got inf \(float\)$"),
+    ("infinite-reward-scale", lambda p: TrainConfig(reward_scale=math.inf), ValueError,
+     r"^reward_scale must be a finite number that fits float32 .* or None .*, got inf"),
+    ("env-parameter-overflows-float32",
+     lambda p: envs.make("load_balance", job_size_scale=1e39), ValueError,
+     r"^load_balance parameter job_size_scale must be a finite number that fits float32 "
+     r"\(\|x\| <= 3.403e\+38\), got 1e\+39 \(float\)$"),
+    ("env-list-parameter-overflows-float32",
+     lambda p: envs.make("load_balance_2", service_rates=[1e39, 1.0]), ValueError,
+     r"^load_balance_2 parameter service_rates must be a list of finite numbers that fit "
+     r"float32 .*, got \[1e\+39, 1.0\]"),
+    ("max-grad-norm-negative", lambda p: TrainConfig(max_grad_norm=-1.0), ValueError,
+     r"^max_grad_norm must be > 0 or None \(no clipping\), got -1.0"),
+    ("max-grad-norm-zero", lambda p: TrainConfig(max_grad_norm=0.0), ValueError,
+     r"^max_grad_norm must be > 0 or None \(no clipping\), got 0.0"),
 ]  # fmt: skip
 
 
@@ -125,22 +173,55 @@ def test_bad_input_gets_a_clear_error_before_any_work(tmp_path, call, error, pat
     assert re.search(pattern, str(raised.value)), str(raised.value)
 
 
+def _test_functions() -> set[str]:
+    """The names of the test functions defined in tests/*.py (read, not imported)."""
+    names = set()
+    for file in (ROOT / "tests").glob("test_*.py"):
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name.startswith("test_"):
+                names.add(node.name)
+    return names
+
+
 def test_every_row_of_the_reliability_table_has_a_test():
+    """A row counts as tested when it is a case of the parametrized test above, or when some
+    tests/*.py defines ``test_<row id with _ for ->``; no name is listed by hand."""
     doc = (ROOT / "docs" / "RELIABILITY.md").read_text()
-    rows = set(re.findall(r"^\| `([a-z0-9-]+)` \|", doc, re.M))
-    tested = {c[0] for c in CASES} | {
-        "checkpoint-of-another-config",  # the tests below
-        "unwritable-run-folder",
-        "resume-changed-config",
-        "env-kwargs-not-json",
-        "nan-during-training",  # tests/test_runs.py::test_a_nan_stops_training_...
-    }
-    assert rows == tested, (rows - tested, tested - rows)
-    assert len(rows) >= 15
+    rows = re.findall(r"^\| `([a-z0-9-]+)` \|", doc, re.M)
+    assert len(rows) == len(set(rows)), "a row id is used twice"
+    functions = _test_functions()
+    cases = {c[0] for c in CASES}
+    untested = [
+        r for r in rows if r not in cases and f"test_{r.replace('-', '_')}" not in functions
+    ]
+    assert not untested, f"rows without a test: {untested}"
+    assert not cases - set(rows), f"cases without a row: {sorted(cases - set(rows))}"
+    assert len(rows) >= 30
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
-def test_unwritable_run_folder(tmp_path):
+def one_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_unwritable_run_folder(tmp_path, capsys):
+    """Also as root (CI): a run folder under a regular file cannot be created."""
+    write(tmp_path / "file", "x")
+    run_dir = tmp_path / "file" / "run"
+    with no_compilation():
+        assert cli.main(["--env", "grid_world_1d", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot write the run folder .*file/run: Not a directory; choose a "
+        r"writable folder with --run-dir \(or --runs-root\)",
+        one_line(capsys.readouterr().err),
+    )
+    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
+        check_writable(run_dir)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into a read-only folder")
+def test_unwritable_run_folder_read_only(tmp_path):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
@@ -148,11 +229,152 @@ def test_unwritable_run_folder(tmp_path):
         check_writable(locked / "run")
 
 
-def test_unwritable_run_folder_under_a_file(tmp_path):
-    """(Also as root:) a run folder whose parent is a file cannot be created."""
-    write(tmp_path / "file", "x")
-    with no_compilation(), pytest.raises(PermissionError, match=r"cannot write the run folder"):
-        check_writable(tmp_path / "file" / "run")
+def test_unwritable_checkpoints_folder(tmp_path, capsys):
+    """A run folder whose checkpoints/ cannot be written (here a file, so that it holds as
+    root too; a read-only folder takes the same path) fails in one line before any work, from
+    train.py and from train()."""
+    run_dir = tmp_path / "r"
+    write(run_dir / "checkpoints", "not a folder")
+    with no_compilation():
+        assert cli.main(["--env", "grid_world_1d", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot write the run folder's checkpoints/ folder .*r/checkpoints: "
+        r".*; choose a writable folder with --run-dir \(or --runs-root\)",
+        one_line(capsys.readouterr().err),
+    )
+    cfg = tiny_config("grid_world_1d")
+    trainer = Trainer(cfg)
+    with pytest.raises(PermissionError, match=r"cannot write the run folder's checkpoints/"):
+        train(cfg, trainer=trainer, run_dir=run_dir)
+    assert trainer.traces == 0  # the training program was never even traced
+
+
+def test_config_seed_not_a_number(tmp_path, capsys):
+    """A config file's bad value fails in one line, before the run folder is created."""
+    file = write(tmp_path / "c.json", json.dumps({"env": "grid_world_1d", "seed": "abc"}))
+    with no_compilation():
+        assert cli.main(["--config", str(file), "--runs-root", str(tmp_path / "runs")]) == 2
+    assert re.fullmatch(
+        r"train.py: error: config file .*c.json: seed must be an integer, got 'abc' \(str\)",
+        one_line(capsys.readouterr().err),
+    )
+    assert not (tmp_path / "runs").exists()
+
+
+def _wrong_values(hint) -> list:
+    """Values of the wrong type for an annotation: always an object(); True where an integer
+    is allowed (bool is an int in Python), the string "1" for a number, and inf, nan and
+    1e39 (float32's inf) where a float is."""
+    options = typing.get_args(hint) or (hint,)
+    wrong = [object()]
+    if int in options or float in options:
+        wrong += [True, "1"]
+    if float in options:
+        wrong += [math.inf, math.nan, 1e39]
+    return wrong
+
+
+def test_every_field_type_checked():
+    """Every TrainConfig field, read from the dataclass (a field added later is covered),
+    refuses values of another type, in one line naming it, before any work."""
+    assert len(field_types()) >= 40
+    for name, hint in field_types().items():
+        for value in _wrong_values(hint):
+            with no_compilation(), pytest.raises(ValueError) as raised:
+                TrainConfig(**{name: value})
+            assert re.fullmatch(rf"{name} must be .*, got .*", str(raised.value)), str(raised.value)
+    defaults = TrainConfig()
+    assert TrainConfig.from_dict(json.loads(json.dumps(defaults.to_dict()))) == defaults
+
+
+def test_every_env_parameter_type_checked():
+    """Every parameter of every registered environment's ``make_params`` (read from its
+    annotations) refuses values of another type, before the environment is built."""
+    checked = 0
+    for name in envs.registered():
+        env_cls = envs.make(name).__class__
+        hints = typing.get_type_hints(env_cls.make_params)
+        hints.pop("return", None)
+        for param, hint in hints.items():
+            for value in _wrong_values(hint):
+                with no_compilation(), pytest.raises(ValueError) as raised:
+                    envs.make(name, **{param: value})
+                assert re.fullmatch(rf"{name} parameter {param} must be .*", str(raised.value))
+                checked += 1
+    assert checked >= 100
+
+
+def tiny_checkpoint(run_dir: Path, cfg: TrainConfig, iteration: int) -> None:
+    """A run folder with config.json and a checkpoint at ``iteration`` (numpy only)."""
+    cfg.save(run_dir / "config.json")
+    checkpoints = Checkpointer(run_dir / "checkpoints")
+    checkpoints.save(iteration, {"x": np.zeros(2)}, {"eval_iteration": np.arange(2)})
+    checkpoints.close()
+
+
+def test_resume_fewer_iterations(tmp_path, capsys):
+    """A run that has done 6 iterations refuses --num-iterations 2 (config.json would say 2
+    while the logs hold 6), before any work, and leaves config.json as it was."""
+    run_dir = tmp_path / "r"
+    tiny_checkpoint(run_dir, tiny_config(num_iterations=6), 6)
+    before = (run_dir / "config.json").read_text()
+    with no_compilation():
+        assert cli.main(["--resume", str(run_dir), "--num-iterations", "2"]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*r with num_iterations=2: it has done 6 iterations "
+        r"\(its latest checkpoint\); give --num-iterations 6 or more \(more extends the run\), "
+        r"or start a new run",
+        one_line(capsys.readouterr().err),
+    )
+    with no_compilation(), pytest.raises(ValueError, match=r"it has done 6 iterations"):
+        train(tiny_config(num_iterations=5), run_dir=run_dir, resume=True)
+    assert (run_dir / "config.json").read_text() == before
+
+
+def test_resume_hint_with_a_space(tmp_path, capsys, monkeypatch):
+    """Ctrl-C prints a --resume command that pastes back into a shell as it is."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(idb_jax, "train", interrupted)
+    run_dir = tmp_path / "my runs" / "it's here"
+    args = ["--env", "grid_world_1d", "--run-dir", str(run_dir), "--progress", "none"]
+    assert cli.main(args) == 130
+    hint = capsys.readouterr().err.strip().splitlines()[-1]
+    command = hint.removeprefix("interrupted; continue with: ")
+    assert shlex.split(command) == ["python", "train.py", "--resume", str(run_dir)]
+
+
+def test_nan_checkpoint_refused(tmp_path):
+    """A state holding NaN or inf is never written as a checkpoint, and one on disk (from an
+    older version) is never restored."""
+    checkpoints = Checkpointer(tmp_path / "checkpoints")
+    history = {"eval_iteration": np.arange(2)}
+    with no_compilation(), pytest.raises(NonFiniteCheckpoint, match=r"refusing to checkpoint"):
+        checkpoints.save(2, {"w": np.array([1.0, np.nan])}, history)
+    with pytest.raises(NonFiniteCheckpoint, match=r"history.* NaN or inf|NaN or inf"):
+        checkpoints.save(2, {"w": np.ones(2)}, {"test_return": np.array([np.inf])})
+    assert checkpoints.latest() is None
+    item = {"state": {"00000": np.array([np.inf])}, "history": history}
+    import orbax.checkpoint as ocp
+
+    checkpoints.manager.save(4, args=ocp.args.StandardSave(item), force=True)
+    checkpoints.manager.wait_until_finished()
+    with pytest.raises(NonFiniteCheckpoint, match=r"iteration 4 .* holds NaN or inf"):
+        checkpoints.restore({"w": np.ones(1)})
+    checkpoints.close()
+
+
+def test_nan_at_iteration_0(tmp_path):
+    """Job sizes that overflow float32 in the very first batch (the scale itself fits): the
+    run stops at iteration 0, before writing heuristics, evaluations or a checkpoint."""
+    cfg = tiny_config(env_kwargs={**TINY_ENVS["load_balance_2"], "job_size_scale": 1e38})
+    with pytest.raises(TrainingDiverged, match=r"iteration 0 \(seed 0\), before any update"):
+        train(cfg, run_dir=tmp_path / "r")
+    assert not (tmp_path / "r" / "heuristics.json").exists()
+    assert not (tmp_path / "r" / "evaluations.jsonl").exists()
+    assert not list((tmp_path / "r" / "checkpoints").iterdir())
 
 
 def test_checkpoint_of_another_config(tmp_path):
@@ -164,12 +386,15 @@ def test_checkpoint_of_another_config(tmp_path):
         train(cfg.replace(baseline="multi"), run_dir=tmp_path / "r", resume=True)
 
 
-def test_resume_changed_config_and_env_kwargs_not_json(tmp_path, capsys):
+def test_resume_changed_config(tmp_path, capsys):
     write(tmp_path / "r" / "config.json", json.dumps(tiny_config().to_dict()))
     (tmp_path / "r" / "checkpoints").mkdir()
     with no_compilation():
         assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
     assert "only --num-iterations may change, but these differ: gamma" in capsys.readouterr().err
+
+
+def test_env_kwargs_not_json(capsys):
     with no_compilation(), pytest.raises(SystemExit):
         cli.main(["--env-kwargs", "{num_jobs: 3}"])
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
