@@ -184,7 +184,8 @@ def test_a_sweep_in_one_program_equals_separate_runs_of_each_setting(swept_run):
     assert swept.metrics["train_return"].shape == (4, 4)  # settings x seeds, iterations
     alone = train(cfg.replace(learning_rate=1e-2))  # the second setting, on its own
     for k, v in alone.metrics.items():
-        np.testing.assert_allclose(swept.metrics[k][2:], v, rtol=1e-5, err_msg=k)
+        # atol: explained variances near 0 are differences of nearly equal float32 numbers
+        np.testing.assert_allclose(swept.metrics[k][2:], v, rtol=1e-5, atol=1e-5, err_msg=k)
     rows = read_jsonl(path / "metrics.jsonl")
     assert [(r["iteration"], r["setting"]) for r in rows[:3]] == [(1, 0), (1, 1), (2, 0)]
     assert load_run(path)["sweep"] == swept.sweep.settings
