@@ -9,6 +9,7 @@ prints the test reward of the learned policy next to the heuristics' on the same
     python train.py --save-config my.json --baseline meta      # write a config, run nothing
     python train.py --config my.json --seed 7                  # run it, overriding a field
     python train.py --resume runs/load_balance-a2c-meta-...    # continue a stopped run
+    python train.py --baseline meta --compare state            # two baselines, one table
 """
 
 from __future__ import annotations
@@ -52,6 +53,11 @@ class RunOptions:
     """FIELD=V1,V2,... (repeatable): train every combination of these values x --num-seeds
     seeds in one program, e.g. --sweep entropy_start=1,0.1 learning_rate=1e-3,3e-4. Fields:
     learning rates, entropy_start/end, ppo_clip, trpo_max_kl, trpo_cg_damping."""
+    compare: tuple[str, ...] = ()
+    """Also train these baselines after --baseline, one after another, with the same config,
+    seeds, training inputs and test inputs, each in a run folder of its own (under --run-dir
+    when given, one subfolder per baseline), and end with one table of all of them next to
+    the heuristics, e.g. --baseline meta --compare state."""
 
 
 @dataclass(frozen=True)
@@ -60,20 +66,54 @@ class Command:
     run: Annotated[RunOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=RunOptions)
 
 
-def report(cfg: TrainConfig, result) -> str:
-    final = np.asarray(result.evaluations["test_return"])[..., -1, :]
-    rows = [("policy (" + f"{cfg.algo}, {cfg.baseline})", final.mean(), final.std())]
-    rows += [(name, r.mean(), r.std()) for name, r in result.heuristics.items()]
+def relative(mean: float, reference: float) -> str:
+    """How much higher ``mean`` is than ``reference``, in percent of ``|reference|``."""
+    return f"{100 * (mean - reference) / abs(reference):+.1f}%" if reference else "-"
+
+
+def report(
+    cfg: TrainConfig, results: dict, caption: str = "total reward (higher is better)"
+) -> str:
+    """The final test reward of every trained baseline (``{baseline: result}``) and every
+    heuristic on the same unseen inputs, best first, each relative to the best heuristic;
+    with two baselines or more, paired comparisons of each against the first."""
+    finals = {
+        b: np.asarray(r.evaluations["test_return"])[..., -1, :] for b, r in results.items()
+    }  # [seeds, inputs] or [inputs]
+    heuristics = next(iter(results.values())).heuristics
+    # std over inputs (of the mean over seeds); with seeds, also std over seeds (of the mean
+    # over inputs): how much the run itself varies
+    rows = [
+        (f"policy ({cfg.algo}, {b})", f.mean(), f.reshape(-1, f.shape[-1]).mean(0).std(),
+         f.mean(-1).std() if f.ndim > 1 else None)
+        for b, f in finals.items()
+    ]  # fmt: skip
+    rows += [(name, r.mean(), r.std(), None) for name, r in heuristics.items()]
     rows.sort(key=lambda r: -r[1])
+    best = max((r.mean() for r in heuristics.values()), default=None)
     width = max(len(r[0]) for r in rows)
     seeds = f", {cfg.num_seeds} seeds" if cfg.num_seeds > 1 else ""
     lines = [f"test reward on {cfg.num_test_inputs} unseen input sequences of {cfg.env}{seeds}:"]
-    lines += [f"  {'':{width}}  {'mean':>14}  {'std':>12}"]
-    lines += [f"  {name:{width}}  {mean:14.1f}  {std:12.1f}" for name, mean, std in rows]
-    if cfg.num_seeds > 1:
-        per_seed = final.mean(-1)
+    lines += [f"  ({caption})"]
+    seed_column = f"  {'std over seeds':>14}" if seeds else ""
+    lines += [
+        f"  {'':{width}}  {'mean':>14}  {'std over inputs':>15}{seed_column}  "
+        f"{'vs best heuristic':>17}"
+    ]
+    for name, mean, std, seed_std in rows:
+        line = f"  {name:{width}}  {mean:14.1f}  {std:15.1f}"
+        if seeds:
+            line += f"  {seed_std:14.1f}" if seed_std is not None else f"  {'':14}"
+        lines.append(line + f"  {relative(mean, best) if best is not None else '-':>17}")
+    first, *others = finals
+    for b in others:
+        # paired: the same test inputs (and seeds) for both, so compare input by input
+        mine, theirs = finals[first].reshape(-1), finals[b].reshape(-1)
+        wins = int((mine > theirs).sum())
         lines += [
-            f"  policy mean over seeds {per_seed.mean():.1f}, std over seeds {per_seed.std():.1f}"
+            f"  {first} vs {b}: {relative(mine.mean(), theirs.mean())} mean test reward, "
+            f"better on {wins} of {mine.size} (seed, input) pairs, median difference "
+            f"{np.median(mine - theirs):+.1f}"
         ]
     return "\n".join(lines)
 
@@ -103,6 +143,26 @@ def parse_sweep(items: tuple[str, ...]) -> dict[str, list[float]]:
                 f"got {item!r}"
             ) from None
     return sweep
+
+
+def compared_configs(cfg: TrainConfig, run: RunOptions) -> dict[str, TrainConfig]:
+    """The configs of --compare's baselines (``cfg`` with another baseline), checked."""
+    if not run.compare:
+        return {}
+    if run.resume is not None or run.sweep:
+        raise ValueError(
+            "--compare trains new runs of one config; it cannot be combined with --resume or "
+            "--sweep (resume each run folder on its own)"
+        )
+    configs = {}
+    for baseline in run.compare:
+        if baseline == cfg.baseline or baseline in configs:
+            raise ValueError(
+                f"--compare {baseline} repeats a baseline; give each baseline once, and not "
+                f"--baseline ({cfg.baseline}) again"
+            )
+        configs[baseline] = cfg.replace(baseline=baseline)  # a ValueError names the choices
+    return configs
 
 
 def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
@@ -166,48 +226,63 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sweep = parse_sweep(run.sweep)
         check_sweep(cfg, sweep)  # the fields and values, before any work
-        envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
+        env = envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
+        configs = {cfg.baseline: cfg} | compared_configs(cfg, run)
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
         # A new run's folder is created here, atomically (its own, among runs started at once).
-        run_dir = run.resume or run.run_dir or default_run_dir(cfg, run.runs_root)
-        check_writable(run_dir)  # and its checkpoints/
+        run_dirs = {}
+        for baseline, c in configs.items():
+            if run.resume is not None:
+                run_dirs[baseline] = run.resume
+            elif run.run_dir is not None:
+                run_dirs[baseline] = run.run_dir / baseline if run.compare else run.run_dir
+            else:
+                run_dirs[baseline] = default_run_dir(c, run.runs_root)
+            check_writable(run_dirs[baseline])  # and its checkpoints/
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     maybe_initialize_distributed()
-    verb = "resuming" if run.resume else "run folder"
-    print(f"{verb}: {run_dir}", flush=True)
-    progress = Progress(cfg.num_iterations, run.progress)
-    try:
-        result = train(
-            cfg,
-            progress_fn=progress,
-            run_dir=run_dir,
-            resume=run.resume is not None,
-            checkpoint_every=run.checkpoint_every,
-            tensorboard=run.tensorboard,
-            sweep=sweep,
-        )
-    except (
-        CheckpointMismatch,
-        FileNotFoundError,
-        PermissionError,
-        ValueError,
-        TrainingDiverged,
-    ) as e:
+    results = {}
+    for baseline, c in configs.items():
+        run_dir = run_dirs[baseline]
+        verb = "resuming" if run.resume else "run folder"
+        print(f"{verb}: {run_dir}" + (f" ({baseline})" if run.compare else ""), flush=True)
+        progress = Progress(c.num_iterations, run.progress)
+        try:
+            results[baseline] = train(
+                c,
+                progress_fn=progress,
+                run_dir=run_dir,
+                resume=run.resume is not None,
+                checkpoint_every=run.checkpoint_every,
+                tensorboard=run.tensorboard,
+                sweep=sweep,
+            )
+        except (
+            CheckpointMismatch,
+            FileNotFoundError,
+            PermissionError,
+            ValueError,
+            TrainingDiverged,
+        ) as e:
+            progress.close()
+            print(f"train.py: error: {e}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            progress.close()
+            hint = shlex.join(["python", "train.py", "--resume", str(run_dir)])
+            print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
+            return 130
         progress.close()
-        print(f"train.py: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        progress.close()
-        hint = shlex.join(["python", "train.py", "--resume", str(run_dir)])
-        print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
-        return 130
-    progress.close()
-    print(report(cfg, result) if not sweep else sweep_report(cfg, result))
-    plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])
-    print(f"run folder: {run_dir} (plots: {plots})")
+    if sweep:
+        print(sweep_report(cfg, results[cfg.baseline]))
+    else:
+        print(report(cfg, results, env.reward_description))
+    for run_dir in run_dirs.values():
+        plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])
+        print(f"run folder: {run_dir} (plots: {plots})")
     return 0
 
 

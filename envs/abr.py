@@ -672,6 +672,7 @@ class ABR(InputDrivenEnv):
 
     discrete = True
     name = "abr"
+    reward_description = "total QoE of a video session, linear QoE in Mbps (higher is better)"
 
     def make_params(
         self,

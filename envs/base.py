@@ -32,6 +32,8 @@ class InputDrivenEnv(abc.ABC):
 
     name: ClassVar[str]
     discrete: ClassVar[bool]
+    reward_description: ClassVar[str] = "total reward per episode (higher is better)"
+    """What an episode's total reward measures, with its unit: the caption of result tables."""
 
     def __init__(self, **overrides: Any):
         self._default_params = self.make_params(**overrides)

@@ -59,6 +59,7 @@ class GridWorld1D(InputDrivenEnv):
 
     discrete = True
     name = "grid_world_1d"
+    reward_description = "total reward = final position on the line (higher is better)"
 
     def make_params(self, horizon: int = 100) -> GridWorldParams:
         if not isinstance(horizon, int | np.integer) or horizon < 1:

@@ -137,6 +137,10 @@ class LoadBalance(InputDrivenEnv):
 
     discrete = True
     name = "load_balance"
+    reward_description = (
+        "total reward = minus the jobs' time in the system (completion - arrival) summed "
+        "over jobs, in time units (higher is better)"
+    )
 
     def make_params(
         self,

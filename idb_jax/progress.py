@@ -29,6 +29,12 @@ class Progress:
             self.bar = tqdm(total=total, unit="it", file=self.stream, dynamic_ncols=True)
         self.done = 0
         self.last = (0.0, 0.0)  # (env_steps, seconds) at the previous call
+        # The first chunk waits for the compiler (tens of seconds): say so, not a silent wait.
+        if self.bar is not None:
+            self.bar.set_description("compiling the training step")
+        elif mode == "lines":
+            print("compiling the training step (the first chunk waits for it)...", file=self.stream,
+                  flush=True)  # fmt: skip
 
     def __call__(self, iteration: int, info: dict[str, Any]) -> None:
         # The rate over the latest chunk (the first one also pays for compilation).
@@ -36,7 +42,10 @@ class Progress:
         rate = (steps - self.last[0]) / max(seconds - self.last[1], 1e-9)
         self.last = (steps, seconds)
         warning = info.get("warning")
+        compiled = info.get("compile_seconds")
         if self.bar is not None:
+            if compiled is not None:
+                self.bar.set_description(f"compiled in {compiled:.0f} s")
             self.bar.update(iteration - self.done)
             postfix = {
                 "steps/s": f"{rate:.3g}",
@@ -47,6 +56,8 @@ class Progress:
                 postfix["WARNING"] = warning.split(":")[0]
             self.bar.set_postfix(postfix, refresh=True)
         elif self.mode == "lines":
+            if compiled is not None:
+                print(f"compiled the training step in {compiled:.1f} s", file=self.stream)
             print(
                 f"iteration {iteration:6d}/{self.total}  train return "
                 f"{info['train_return']:12.5g}  test return {info['test_return']:12.5g}  "

@@ -554,7 +554,8 @@ def train(
 
     ``progress_fn(iteration, info)`` is called after every chunk of ``eval_every`` iterations
     with that chunk's metrics (means over the chunk and the seeds), ``test_return`` (the
-    latest test), ``env_steps`` (per seed, so far) and ``seconds`` (since the start).
+    latest test), ``env_steps`` (per seed, so far) and ``seconds`` (since the start); the first
+    call also gets ``compile_seconds``, the time spent compiling the training chunk.
     ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
     ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
     checkpoint and ends where an uninterrupted run would. ``devices``: spread the seeds (or the
@@ -660,7 +661,10 @@ def train(
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
     stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
+    # jit compiles on the first call, before it dispatches: this call's time is the compile
+    compile_start = time.perf_counter()
     pending = chunk(state, test_inputs) if history.iterations < total else None
+    compile_seconds: float | None = time.perf_counter() - compile_start
     try:
         while pending is not None:
             new_state, metrics, test_returns, finite = pending
@@ -711,6 +715,8 @@ def train(
                 summary["seconds"] = time.perf_counter() - start_time
                 if stalled is not None:
                     summary["warning"] = stalled
+                if compile_seconds is not None:  # the first call only
+                    summary["compile_seconds"], compile_seconds = compile_seconds, None
                 progress_fn(done, summary)
     finally:
         if writer is not None:

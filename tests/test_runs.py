@@ -154,6 +154,44 @@ def test_cli_saves_a_config_and_runs_from_it_with_overrides(tmp_path, capsys):
     assert [e["iteration"] for e in read_jsonl(run_dir / "evaluations.jsonl")] == [0, 2]
 
 
+TINY_FLAGS = [
+    "--env", "load_balance_2", "--env-kwargs", '{"num_jobs": 24}', "--num-iterations", "2",
+    "--eval-every", "2", "--num-inputs", "2", "--rollouts-per-input", "2",
+    "--num-test-inputs", "4", "--num-value-networks", "3", "--hidden-sizes", "16", "8",
+    "--lstm-size", "8", "--inner-sample-steps", "8", "--progress", "none",
+]  # fmt: skip
+
+
+def test_cli_compare_trains_each_baseline_on_the_same_inputs_into_one_table(tmp_path, capsys):
+    run_dir = tmp_path / "cmp"
+    args = [*TINY_FLAGS, "--baseline", "lstm", "--compare", "state", "--run-dir", str(run_dir)]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    for baseline in ("lstm", "state"):
+        assert TrainConfig.load(run_dir / baseline / "config.json").baseline == baseline
+        assert f"policy (a2c, {baseline})" in out
+    assert "vs best heuristic" in out and "least_work_left" in out
+    assert "lstm vs state: " in out and "of 4 (seed, input) pairs" in out
+    # the same test inputs: the heuristics' scores in the two run folders agree
+    h = [json.loads((run_dir / b / "heuristics.json").read_text()) for b in ("lstm", "state")]
+    assert h[0] == h[1]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--baseline", "state", "--compare", "state"], "repeats a baseline"),
+        (["--compare", "group", "group"], "repeats a baseline"),
+        (["--compare", "metta"], "baseline='metta' is unknown; choose one of"),
+        (["--compare", "group", "--sweep", "learning_rate=1e-3,1e-2"], "cannot be combined"),
+    ],
+)
+def test_cli_compare_refuses_bad_baselines_before_any_work(tmp_path, capsys, flags, message):
+    assert cli.main([*TINY_FLAGS, *flags, "--runs-root", str(tmp_path / "runs")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # no run folder was made
+
+
 def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
     path, _, _ = finished_run
     assert cli.main(["--resume", str(path), "--learning-rate", "0.5"]) == 2

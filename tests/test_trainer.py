@@ -147,6 +147,10 @@ def test_collapsed_policy(collapsing):
     np.testing.assert_array_equal(stalled, grad_norm == 0)
     assert stalled[-STALL_ITERATIONS:].all()
     assert result.metrics["entropy"][-1] == 0
+    first, second, third = lines.splitlines()[:3]  # the compile is announced, then timed
+    assert first.startswith("compiling the training step")
+    assert re.fullmatch(r"compiled the training step in \d+\.\d s", second), second
+    assert third.startswith("iteration      4/12")
     last = lines.splitlines()[-1]
     pattern = r"WARNING: policy collapsed \(entropy 0\): the policy gradient has been exactly 0 "
     assert re.search(pattern + r"for the last \d+ iterations \(seed 0\)", last), last

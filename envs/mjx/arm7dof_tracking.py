@@ -119,6 +119,10 @@ class Arm7DofTracking(InputDrivenEnv):
 
     discrete = False
     name = "arm7dof_tracking"
+    reward_description = (
+        "total reward = minus the squared distance to the target, summed over decisions (higher "
+        "is better)"
+    )
 
     def __init__(self, **overrides: Any):
         super().__init__(**overrides)

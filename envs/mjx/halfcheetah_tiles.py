@@ -175,6 +175,9 @@ class HalfCheetahTiles(InputDrivenEnv):
 
     discrete = False
     name = "halfcheetah_tiles"
+    reward_description = (
+        "total reward = forward velocity - control cost, summed over decisions (higher is better)"
+    )
 
     def __init__(self, **overrides: Any):
         super().__init__(**overrides)

@@ -105,6 +105,10 @@ class Walker2dWind(InputDrivenEnv):
 
     discrete = False
     name = "walker2d_wind"
+    reward_description = (
+        "total reward = forward velocity + healthy bonus - control cost, summed over decisions "
+        "(higher is better)"
+    )
     may_end_early = True  # the walker falls
 
     def __init__(self, **overrides: Any):
