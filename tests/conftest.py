@@ -6,10 +6,19 @@ import os
 import shutil
 import tempfile
 
-import jax
+# The tests' programs are tiny: running them takes microseconds, compiling them (LLVM's
+# optimization passes) is the suite's cost. Optimization level 0 compiles them about twice as
+# fast. Set before JAX starts its backend, so every xdist worker and subprocess inherits it; a
+# level the user set in XLA_FLAGS is kept.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
+
+import jax  # noqa: E402
 import pytest
 
-from idb_jax import TrainConfig
+from idb_jax import TrainConfig  # noqa: E402
 
 TINY_ENVS = {
     "grid_world_1d": {"horizon": 12},

@@ -317,9 +317,8 @@ print("ok")
 
 
 def test_seeds_or_inputs_sharded_over_four_devices_match_one_device():
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT)
-    )
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), PYTHONPATH=str(ROOT))
     out = subprocess.run(
         [sys.executable, "-c", SHARDING_CHECK], env=env, cwd=ROOT, capture_output=True, text=True
     )
