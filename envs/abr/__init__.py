@@ -1,0 +1,124 @@
+"""Adaptive bitrate (ABR) video streaming (paper appendix J, after Pensieve, Mao et al. 2017).
+
+A client streams a video of ``num_chunks`` chunks (the 490 four-second chunks of Envivio-Dash3),
+each encoded at 6 bitrates (300, 750, 1200, 1850, 2850, 4300 kbps). The episode ends after the
+last chunk (``episode_length = num_chunks``).
+
+Action: the bitrate index (0 to 5) of the next chunk; one step downloads one chunk.
+
+Input (the exogenous sequence): the network bandwidth, a trace ``Inputs(time_s, bandwidth_mbps,
+length, start_s)`` in seconds and Mbps: piecewise constant, sample ``i`` holding for
+``time_s[i + 1] - time_s[i]`` seconds (the last one for 1 s), the episode starting ``start_s``
+seconds into the trace and wrapping around at its end (its period is ``time_s[length - 1] -
+time_s[0] + 1``). Zero-bandwidth samples are allowed (time passes, no byte flows); a trace with
+no positive sample is rejected. ``sample_inputs`` draws a training, test or synthetic trace
+(``input_source``; ``traces.py``, ``synthetic.py``); ``test_inputs`` draws held-out ones.
+
+Dynamics (``env.py``, one step): the request waits ``link_rtt_s`` (80 ms) of trace time, then
+the chunk's bytes flow at ``bandwidth * packet_payload_portion`` (0.95); the download drains the
+buffer (rebuffering once it is empty), the chunk adds ``chunk_duration_s`` (4 s) to it, and a
+buffer above ``buffer_cap_s`` (40 s) makes the client wait, while the video plays and the trace
+clock runs, until it is back at the cap. The episode is a deterministic function of the input
+sequence and the actions (no delay noise).
+
+Reward (linear QoE, Pensieve section 5.1), per chunk, in Mbps: ``r_mbps - rebuffer_penalty *
+rebuffer_s - smoothness_penalty * |r_mbps - previous r_mbps|``, penalties 4.3 per second of
+rebuffering and 1 per Mbps of change, no change penalty on the first chunk.
+
+Observation, ``f32[25]`` (Pensieve's state, flattened; entries before the first chunk are 0):
+
+==========  =================================================================================
+``[0:8]``   measured throughput of the last 8 chunks, oldest first, in MB/s (Mbps / 8), each
+            measured as chunk bytes over its whole download time (RTT included), as Pensieve
+``[8:16]``  download time of the last 8 chunks, in units of 10 s
+``[16]``    buffer level, in units of 10 s
+``[17]``    chunks left / ``num_chunks``
+``[18]``    the last chunk's bitrate / the top bitrate (0 before the first chunk)
+``[19:25]`` the next chunk's size at each bitrate, in MB (0 after the last chunk)
+==========  =================================================================================
+
+``info``: ``chunk``, ``bitrate_kbps``, ``rebuffer_s``, ``buffer_s`` (after the step),
+``download_time_s``, ``throughput_mbps``, ``sleep_s`` and ``wall_time_s`` (since the episode's
+start, the end of this step's wait); all 0 for a step after ``done``.
+
+Heuristics (``heuristics.py``): ``HEURISTICS``, buffer-based (BBA), rate-based (RB) and
+robustMPC. Where a download ends in the trace, exactly and in O(log trace length): ``clock.py``.
+"""
+
+from envs.abr.clock import Link, TracePosition
+from envs.abr.clock import _make_link as _make_link  # used by tests
+from envs.abr.env import (
+    ABR,
+    BITRATES_KBPS,
+    HISTORY_LEN,
+    INPUT_SOURCES,
+    MIN_DRAIN_QUANTUM_S,
+    MPC_WINDOW,
+    NUM_CHUNKS,
+    THROUGHPUT_MEMORY,
+    ABRParams,
+    ABRState,
+)
+from envs.abr.heuristics import (
+    HEURISTICS,
+    MPC_HORIZON,
+    buffer_based,
+    harmonic_mean_throughput,
+    make_buffer_based,
+    mpc_plan_values,
+    rate_based,
+    robust_mpc,
+    robust_mpc_throughput,
+)
+from envs.abr.heuristics import _plans as _plans  # used by tests
+from envs.abr.synthetic import SyntheticModel, fit_synthetic, sample_synthetic
+from envs.abr.synthetic import _window_means as _window_means  # used by tests
+from envs.abr.traces import (
+    DATA_DIR,
+    MAX_TRACE_LEN,
+    NORWAY_TRACE_DIR,
+    TEST_EVERY,
+    VIDEO_CHUNK_BYTES,
+    Inputs,
+    load_chunk_bytes,
+    load_trace,
+    load_trace_dir,
+    split_train_test,
+)
+
+__all__ = [
+    "ABR",
+    "BITRATES_KBPS",
+    "DATA_DIR",
+    "HEURISTICS",
+    "HISTORY_LEN",
+    "INPUT_SOURCES",
+    "MAX_TRACE_LEN",
+    "MIN_DRAIN_QUANTUM_S",
+    "MPC_HORIZON",
+    "MPC_WINDOW",
+    "NORWAY_TRACE_DIR",
+    "NUM_CHUNKS",
+    "TEST_EVERY",
+    "THROUGHPUT_MEMORY",
+    "VIDEO_CHUNK_BYTES",
+    "ABRParams",
+    "ABRState",
+    "Inputs",
+    "Link",
+    "SyntheticModel",
+    "TracePosition",
+    "buffer_based",
+    "fit_synthetic",
+    "harmonic_mean_throughput",
+    "load_chunk_bytes",
+    "load_trace",
+    "load_trace_dir",
+    "make_buffer_based",
+    "mpc_plan_values",
+    "rate_based",
+    "robust_mpc",
+    "robust_mpc_throughput",
+    "sample_synthetic",
+    "split_train_test",
+]

@@ -1,0 +1,412 @@
+"""The ``abr`` environment: parameters, state and one step (the contract: ``envs.abr``).
+
+One step, for a chunk of ``b`` bytes at bitrate ``r`` (Pensieve's simulator, with the choices
+below):
+
+1. The request waits ``link_rtt_s`` (80 ms, Pensieve's ``LINK_RTT``) of trace time, during which
+   no payload flows; then the ``b`` bytes flow at ``bandwidth * packet_payload_portion`` (0.95,
+   Pensieve's ``PACKET_PAYLOAD_PORTION``). ``download_time = link_rtt_s + transfer time``.
+   Pensieve adds the RTT to the delay without moving its trace clock; here the trace clock is
+   the wall clock, so the RTT's time passes on the trace. Set ``link_rtt_s=0`` and
+   ``packet_payload_portion=1`` for the bare model of ``shared/API.md``.
+2. ``rebuffer = max(download_time - buffer, 0)``; ``buffer = max(buffer - download_time, 0) +
+   chunk_duration_s``.
+3. A buffer above ``buffer_cap_s`` (40 s) makes the client wait before its next request until
+   the buffer is back at the cap: ``sleep = buffer - buffer_cap_s``. The video plays on while
+   the client waits (``buffer -= sleep``, no rebuffering) and the trace clock advances by
+   ``sleep``: the bandwidth of that time goes unused. Pensieve waits in ticks of 0.5 s
+   (``DRAIN_BUFFER_SLEEP_TIME``), ``sleep = ceil(excess / 0.5) * 0.5``, leaving the buffer up to
+   0.5 s below the cap: ``drain_quantum_s=0.5`` does that. The default, 0, keeps the episode a
+   continuous function of the trace, so float32 rounding cannot flip a whole tick.
+4. Reward (linear QoE, Pensieve section 5.1): ``r_mbps - rebuffer_penalty * rebuffer -
+   smoothness_penalty * |r_mbps - previous r_mbps|``, with penalties 4.3 and 1 and no change
+   penalty on the first chunk.
+
+There is no multiplicative delay noise (Pensieve's training simulator draws one per chunk): the
+episode is a deterministic function of the input sequence and the actions, which is what input
+repeatability means. Where in the trace each download ends is ``envs.abr.clock``'s business.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.abr.clock import (
+    Link,
+    TracePosition,
+    _download,
+    _elapsed,
+    _idle,
+    _make_link,
+    _start_position,
+)
+from envs.abr.synthetic import SyntheticModel, fit_synthetic, sample_synthetic
+from envs.abr.traces import (
+    _BYTES_PER_MBIT,
+    MAX_TRACE_LEN,
+    NORWAY_TRACE_DIR,
+    Inputs,
+    _as_inputs,
+    _check_trace,
+    _load_trace_banks,
+    _sample_from_bank,
+    load_chunk_bytes,
+)
+from envs.base import InputDrivenEnv, where_done
+
+BITRATES_KBPS = (300.0, 750.0, 1200.0, 1850.0, 2850.0, 4300.0)
+NUM_CHUNKS = 490
+MIN_DRAIN_QUANTUM_S = 1e-6  # smaller ticks overflow ceil(excess / tick) in float32
+HISTORY_LEN = 8  # chunks of throughput / download-time history in the observation
+# robustMPC's estimate at decision t uses chunks t-5..t-1 and its error bound the errors of the
+# last 5 estimates, so the state keeps the last 10 throughputs (the observation shows 8).
+MPC_WINDOW = 5
+THROUGHPUT_MEMORY = 2 * MPC_WINDOW
+
+
+@struct.dataclass
+class ABRParams:
+    """What ``make_params`` builds: the video, the client's and link's constants, the QoE
+    weights, and the trace banks.
+
+    The trace banks (``train_traces`` and ``test_traces``, batched ``Inputs`` padded to
+    ``max_trace_len``, 512 by default, about 0.3 MB for the Norway set) live here, so that
+    ``sample_inputs`` stays a pure function of ``(key, params)``, a jitted program takes the
+    bank as an argument rather than baking it in as a constant, and ``envs.make("abr",
+    trace_dir=...)`` changes the data with no change to the env object. Every ``Inputs`` of one
+    env has the same padded length, so inputs of any source batch and vmap together.
+    """
+
+    bitrates_kbps: jax.Array  # f32[num_bitrates], increasing
+    chunk_bytes: jax.Array  # f32[num_bitrates, num_chunks]
+    chunk_duration_s: jax.Array  # seconds of video per chunk
+    buffer_cap_s: jax.Array
+    drain_quantum_s: jax.Array  # the client waits in ticks of this long (0: exactly)
+    link_rtt_s: jax.Array
+    packet_payload_portion: jax.Array  # payload share of the link's bandwidth
+    rebuffer_penalty: jax.Array  # per second of rebuffering
+    smoothness_penalty: jax.Array  # per Mbps of bitrate change
+    train_traces: Inputs  # batched [num_train, max_trace_len], start 0
+    test_traces: Inputs  # batched [num_test, max_trace_len], start 0
+    synthetic: SyntheticModel
+    num_chunks: int = struct.field(pytree_node=False, default=NUM_CHUNKS)
+    num_bitrates: int = struct.field(pytree_node=False, default=len(BITRATES_KBPS))
+    max_trace_len: int = struct.field(pytree_node=False, default=MAX_TRACE_LEN)
+    input_source: str = struct.field(pytree_node=False, default="train")
+    train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+
+    @property
+    def bitrates_mbps(self) -> jax.Array:
+        return self.bitrates_kbps / 1000.0
+
+
+@struct.dataclass
+class ABRState:
+    """The input trace, its ``Link`` and the trace clock, the buffer and the chunk history."""
+
+    inputs: Inputs
+    link: Link
+    start: TracePosition  # where the episode began
+    position: TracePosition  # the trace clock at the end of the last download
+    idle_s: jax.Array  # f32: trace time still to pass before the next request (the last wait)
+    chunk: jax.Array  # i32: the next chunk to download (= chunks downloaded)
+    buffer_s: jax.Array  # f32
+    last_bitrate: jax.Array  # i32: the last chunk's bitrate index (0 before the first)
+    throughput_mbps: jax.Array  # f32[THROUGHPUT_MEMORY]: the last chunks', most recent last
+    download_time_s: jax.Array  # f32[HISTORY_LEN]: likewise
+    done: jax.Array  # bool
+
+
+@functools.lru_cache(maxsize=8)
+def _trace_sets(trace_dir: str, max_len: int | None, num_states: int) -> dict[str, Any]:
+    """Load, split, pad and fit once per (folder, length, states): numpy arrays and names."""
+    sets, train = _load_trace_banks(trace_dir, max_len)
+    return {**sets, "synthetic": fit_synthetic(train, num_states)}
+
+
+INPUT_SOURCES = ("train", "test", "synthetic")
+
+
+class ABR(InputDrivenEnv):
+    """``abr``; the contract is ``envs.abr``'s docstring, one step this module's."""
+
+    discrete = True
+    name = "abr"
+    reward_description = "total QoE of a video session, linear QoE in Mbps (higher is better)"
+
+    def make_params(
+        self,
+        trace_dir: str | Path | None = None,
+        input_source: str = "train",
+        num_chunks: int = NUM_CHUNKS,
+        max_trace_len: int | None = None,
+        chunk_duration_s: float = 4.0,
+        buffer_cap_s: float = 40.0,
+        drain_quantum_s: float = 0.0,
+        link_rtt_s: float = 0.08,
+        packet_payload_portion: float = 0.95,
+        rebuffer_penalty: float = 4.3,
+        smoothness_penalty: float = 1.0,
+        synthetic_states: int = 8,
+    ) -> ABRParams:
+        if input_source not in INPUT_SOURCES:
+            raise ValueError(f"input_source must be one of {INPUT_SOURCES}, got {input_source!r}")
+        chunk_bytes = load_chunk_bytes()
+        if not isinstance(num_chunks, int | np.integer) or not 1 <= num_chunks <= len(
+            chunk_bytes[0]
+        ):
+            raise ValueError(
+                f"num_chunks must be an integer in [1, {len(chunk_bytes[0])}] (the video's "
+                f"length), got {num_chunks!r}"
+            )
+        if max_trace_len is not None and (
+            not isinstance(max_trace_len, int | np.integer) or max_trace_len < 1
+        ):
+            raise ValueError(f"max_trace_len must be an integer >= 1, got {max_trace_len!r}")
+        if not isinstance(synthetic_states, int | np.integer) or synthetic_states < 1:
+            raise ValueError(f"synthetic_states must be an integer >= 1, got {synthetic_states!r}")
+        for name, v, low, strict in (
+            ("chunk_duration_s", chunk_duration_s, 0.0, True),
+            ("buffer_cap_s", buffer_cap_s, 0.0, True),
+            ("drain_quantum_s", drain_quantum_s, 0.0, False),
+            ("link_rtt_s", link_rtt_s, 0.0, False),
+            ("packet_payload_portion", packet_payload_portion, 0.0, True),
+            ("rebuffer_penalty", rebuffer_penalty, 0.0, False),
+            ("smoothness_penalty", smoothness_penalty, 0.0, False),
+        ):
+            v = float(v)
+            if not math.isfinite(v) or v < low or (strict and v == low):
+                raise ValueError(
+                    f"{name} must be finite and {'>' if strict else '>='} {low}, got {v!r}"
+                )
+        if packet_payload_portion > 1.0:
+            raise ValueError(
+                f"packet_payload_portion must be at most 1, got {packet_payload_portion!r}"
+            )
+        if 0.0 < drain_quantum_s < MIN_DRAIN_QUANTUM_S:
+            raise ValueError(
+                f"drain_quantum_s must be 0 (exact waits) or at least {MIN_DRAIN_QUANTUM_S} s, "
+                f"got {drain_quantum_s!r}: a tinier tick overflows the count of ticks in float32"
+            )
+        if drain_quantum_s > buffer_cap_s:
+            raise ValueError(
+                f"drain_quantum_s ({drain_quantum_s}) must not exceed buffer_cap_s "
+                f"({buffer_cap_s}): a wait could then empty the buffer"
+            )
+        directory = NORWAY_TRACE_DIR if trace_dir is None else Path(trace_dir)
+        sets = _trace_sets(str(directory.resolve()), max_trace_len, int(synthetic_states))
+        f32 = jnp.float32
+        return ABRParams(
+            bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),
+            chunk_bytes=jnp.asarray(chunk_bytes[:, :num_chunks], f32),
+            chunk_duration_s=f32(chunk_duration_s),
+            buffer_cap_s=f32(buffer_cap_s),
+            drain_quantum_s=f32(drain_quantum_s),
+            link_rtt_s=f32(link_rtt_s),
+            packet_payload_portion=f32(packet_payload_portion),
+            rebuffer_penalty=f32(rebuffer_penalty),
+            smoothness_penalty=f32(smoothness_penalty),
+            train_traces=_as_inputs(sets["train"]),
+            test_traces=_as_inputs(sets["test"]),
+            synthetic=SyntheticModel(
+                **{k: jnp.asarray(v, f32) for k, v in sets["synthetic"].items()}
+            ),
+            num_chunks=int(num_chunks),
+            num_bitrates=len(BITRATES_KBPS),
+            max_trace_len=int(sets["max_len"]),
+            input_source=input_source,
+            train_names=sets["train_names"],
+            test_names=sets["test_names"],
+        )
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def sample_inputs(self, key: jax.Array, params: ABRParams) -> Inputs:
+        """A trace of ``params.input_source`` (see ``envs.abr.traces``)."""
+        if params.input_source == "synthetic":
+            return sample_synthetic(key, params.synthetic, params.max_trace_len)
+        bank = params.test_traces if params.input_source == "test" else params.train_traces
+        return _sample_from_bank(key, bank)
+
+    def test_traces(self, params: ABRParams) -> Inputs:
+        """The held-out traces, batched, each from its start."""
+        return params.test_traces
+
+    def test_inputs(self, key: jax.Array, params: ABRParams, num: int) -> Inputs:
+        """``num`` random (held-out trace, offset) draws: the unseen test inputs."""
+        if num < 1:
+            raise ValueError(f"test_inputs: num must be >= 1, got {num!r}")
+        keys = jax.random.split(key, num)
+        return jax.vmap(_sample_from_bank, in_axes=(0, None))(keys, params.test_traces)
+
+    def validate_inputs(self, inputs: Inputs, params: ABRParams) -> None:
+        time, bw = (
+            np.asarray(inputs.time_s, np.float64),
+            np.asarray(inputs.bandwidth_mbps, np.float64),
+        )
+        length, start = np.asarray(inputs.length), np.asarray(inputs.start_s, np.float64)
+        if time.ndim != 1 or length.ndim != 0 or start.ndim != 0:
+            raise ValueError(
+                f"Inputs: expected one trace (time_s 1-D, length and start_s scalars), got shapes "
+                f"{time.shape}, {length.shape}, {start.shape}"
+            )
+        n = int(length)
+        if not 1 <= n <= time.shape[0]:
+            raise ValueError(
+                f"Inputs: length = {n} must be in [1, {time.shape[0]}] (time_s's size)"
+            )
+        _check_trace(time[:n], bw[:n])
+        period = time[n - 1] - time[0] + 1.0
+        if not (np.isfinite(start) and 0.0 <= start < period + 1e-3):
+            raise ValueError(f"Inputs: start_s = {float(start)} must be in [0, period = {period})")
+
+    # --- dynamics -------------------------------------------------------------------------------
+    def reset(
+        self, key: jax.Array, params: ABRParams, inputs: Inputs
+    ) -> tuple[jax.Array, ABRState]:
+        chex.assert_rank([inputs.time_s, inputs.bandwidth_mbps], 1)
+        link = _make_link(inputs, params)
+        # float32 inputs (``from_trace``) run in float32; float64 ones, under jax.enable_x64,
+        # in float64 (which the tests use to check the algorithm apart from rounding).
+        dtype = link.seg_start.dtype
+        start = _start_position(inputs, link)
+        state = ABRState(
+            inputs=inputs,
+            link=link,
+            start=start,
+            position=start,
+            idle_s=jnp.zeros((), dtype),
+            chunk=jnp.int32(0),
+            buffer_s=jnp.zeros((), dtype),
+            last_bitrate=jnp.int32(0),
+            throughput_mbps=jnp.zeros(THROUGHPUT_MEMORY, dtype),
+            download_time_s=jnp.zeros(HISTORY_LEN, dtype),
+            done=jnp.bool_(False),
+        )
+        return self._observation(state, params), state
+
+    def step(
+        self, key: jax.Array, state: ABRState, action: jax.Array, params: ABRParams
+    ) -> tuple[jax.Array, ABRState, jax.Array, jax.Array, dict[str, jax.Array]]:
+        link, live, chunk = state.link, ~state.done, state.chunk
+        bitrate = jnp.clip(jnp.asarray(action).astype(jnp.int32), 0, params.num_bitrates - 1)
+        nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
+
+        # The last step's wait and this request's RTT are one stretch of idle trace time.
+        position = _idle(link, state.position, state.idle_s + params.link_rtt_s)
+        position, transfer = _download(link, position, nbytes)
+        download = params.link_rtt_s + transfer
+        rebuffer = jnp.maximum(download - state.buffer_s, 0.0)
+        buffer = jnp.maximum(state.buffer_s - download, 0.0) + params.chunk_duration_s
+        excess = jnp.maximum(buffer - params.buffer_cap_s, 0.0)
+        quantum = params.drain_quantum_s
+        sleep = jnp.where(
+            quantum > 0, jnp.ceil(excess / jnp.where(quantum > 0, quantum, 1.0)) * quantum, excess
+        )
+        buffer = buffer - sleep
+
+        mbps = params.bitrates_mbps
+        change = jnp.where(chunk > 0, jnp.abs(mbps[bitrate] - mbps[state.last_bitrate]), 0.0)
+        reward = (
+            mbps[bitrate] - params.rebuffer_penalty * rebuffer - params.smoothness_penalty * change
+        )
+        throughput = nbytes / _BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
+        new = ABRState(
+            inputs=state.inputs,
+            link=link,
+            start=state.start,
+            position=position,
+            idle_s=sleep,
+            chunk=chunk + 1,
+            buffer_s=buffer,
+            last_bitrate=bitrate,
+            throughput_mbps=jnp.append(state.throughput_mbps[1:], throughput),
+            download_time_s=jnp.append(state.download_time_s[1:], download),
+            done=chunk + 1 >= params.num_chunks,
+        )
+        new = where_done(state.done, state, new)
+        wall = _elapsed(link, state.start, position) + sleep
+        zero_if_done = lambda x: jnp.where(live, x, jnp.zeros_like(x))
+        info = {
+            "chunk": chunk,
+            "bitrate_kbps": zero_if_done(params.bitrates_kbps[bitrate]),
+            "rebuffer_s": zero_if_done(rebuffer),
+            "buffer_s": zero_if_done(buffer),
+            "download_time_s": zero_if_done(download),
+            "throughput_mbps": zero_if_done(throughput),
+            "sleep_s": zero_if_done(sleep),
+            "wall_time_s": zero_if_done(wall),
+        }
+        return self._observation(new, params), new, zero_if_done(reward), new.done, info
+
+    def _observation(self, state: ABRState, params: ABRParams) -> jax.Array:
+        chunk = state.chunk
+        mbps = params.bitrates_mbps
+        last = jnp.where(chunk > 0, mbps[state.last_bitrate] / mbps[-1], 0.0)
+        next_sizes = jnp.where(
+            chunk < params.num_chunks,
+            params.chunk_bytes[:, jnp.minimum(chunk, params.num_chunks - 1)] / 1e6,
+            0.0,
+        )
+        return jnp.concatenate(
+            [
+                state.throughput_mbps[-HISTORY_LEN:] / 8.0,
+                state.download_time_s / 10.0,
+                jnp.stack(
+                    [
+                        state.buffer_s / 10.0,
+                        (params.num_chunks - chunk) / params.num_chunks,
+                        last,
+                    ]
+                ),
+                next_sizes,
+            ]
+        ).astype(jnp.float32)
+
+    # --- sizes ----------------------------------------------------------------------------------
+    def observation_size(self, params: ABRParams) -> int:
+        return 2 * HISTORY_LEN + 3 + params.num_bitrates
+
+    def num_actions(self, params: ABRParams) -> int:
+        return params.num_bitrates
+
+    def episode_length(self, params: ABRParams) -> int:
+        return params.num_chunks
+
+    # --- what input-dependent baselines may see -------------------------------------------------
+    def input_features(self, inputs: Inputs, params: ABRParams) -> jax.Array:
+        """Row t: the trace's mean bandwidth (Mbps) over ``[start + 4t, start + 4(t + 1))``.
+
+        Chunk ``t`` is requested about ``t`` chunk durations into the episode once the buffer is
+        full (and earlier during start-up), so successive chunk-long windows from the offset are
+        a fixed, action-independent summary of the bandwidth each decision meets. Shape
+        ``f32[num_chunks, 1]``.
+        """
+        link = _make_link(inputs, params)
+        cum_bytes = jnp.real(link.cum_bytes)
+        t = jnp.mod(inputs.start_s, link.period_s) + params.chunk_duration_s * jnp.arange(
+            params.num_chunks + 1, dtype=jnp.float32
+        )
+        whole = jnp.floor(t / link.period_s)
+        within = t - whole * link.period_s
+        last = link.rate.shape[0] - 1
+        i = jnp.clip(jnp.searchsorted(link.seg_start, within, side="right") - 1, 0, last)
+        delivered = (
+            whole * cum_bytes[-1] + cum_bytes[i] + link.rate[i] * (within - link.seg_start[i])
+        )
+        scale = _BYTES_PER_MBIT * params.packet_payload_portion * params.chunk_duration_s
+        return (jnp.diff(delivered) / scale)[:, None]
+
+    def reward_scale(self, params: ABRParams) -> float:
+        """The penalty of one second of rebuffering (4.3), which equals the top bitrate in Mbps:
+        the size of a good chunk's reward and of a bad one's."""
+        return float(params.rebuffer_penalty)

@@ -1,0 +1,248 @@
+"""Bandwidth traces: the ``Inputs`` of ``abr``, reading them from files, and the trace sets.
+
+A trace folder (``trace_dir``; default: the 80 bundled Norway HSDPA traces, ``envs/data/abr``)
+holds traces in Pensieve's text format, one ``time_seconds throughput_mbps`` line per sample,
+every non-hidden file one trace. In file-name order, every fifth trace (indices 4, 9, 14, ...)
+is the test set and the others the training set: 64 and 16 for the Norway traces (a folder of
+fewer than 5 traces serves all of them as both).
+
+``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
+uniformly, from a uniform offset; ``_sample_from_bank``), ``"test"`` (the same from the test
+set) or ``"synthetic"`` (a fresh trace from a model fit to the training traces;
+``envs.abr.synthetic``), for unlimited training inputs. ``ABR.test_traces(params)`` gives the
+test set, ``ABR.test_inputs(key, params, num)`` draws from it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+# The bundled data lives in ``envs/data/abr``, one folder above this package.
+DATA_DIR = Path(__file__).parent.parent / "data" / "abr"
+NORWAY_TRACE_DIR = DATA_DIR / "traces" / "norway_hsdpa"
+VIDEO_CHUNK_BYTES = DATA_DIR / "video" / "envivio_dash3_chunk_bytes.csv"
+
+MAX_TRACE_LEN = 512  # default padded length of a trace; the longest Norway trace has 267 samples
+TEST_EVERY = 5  # every fifth trace (in file-name order) is held out for testing
+
+_BYTES_PER_MBIT = 125_000.0
+
+
+@struct.dataclass
+class Inputs:
+    """One exogenous input sequence: a bandwidth trace and where the episode starts in it.
+
+    ``time_s`` and ``bandwidth_mbps`` hold ``length`` samples then padding (times at the end of
+    the period, bandwidth 0), so that inputs of different traces batch. ``from_trace`` builds
+    one from arrays (validating them, and shifting times so the first sample is at 0, which
+    keeps float32 precision for traces recorded at large absolute times).
+    """
+
+    time_s: jax.Array  # f32[max_len], sample start times (increasing), then the period end
+    bandwidth_mbps: jax.Array  # f32[max_len], >= 0, 0 in the padding
+    length: jax.Array  # i32, the number of real samples
+    start_s: jax.Array  # f32, offset of the episode's start into the trace, in [0, period)
+
+    @classmethod
+    def from_trace(
+        cls,
+        time_s: Any,
+        bandwidth_mbps: Any,
+        start: float = 0.0,
+        max_len: int = MAX_TRACE_LEN,
+    ) -> Inputs:
+        """A trace from arrays; ``start`` (seconds into the trace) is taken modulo its period.
+
+        To batch with the env's own inputs, ``max_len`` must be its ``params.max_trace_len``
+        (``MAX_TRACE_LEN`` unless a ``trace_dir`` holds longer traces).
+        """
+        time, bw, length, start_s = _pad_trace(
+            np.asarray(time_s, np.float64), np.asarray(bandwidth_mbps, np.float64), start, max_len
+        )
+        return cls(
+            jnp.asarray(time, jnp.float32),
+            jnp.asarray(bw, jnp.float32),
+            jnp.int32(length),
+            jnp.float32(start_s),
+        )
+
+    @property
+    def max_len(self) -> int:
+        return int(self.time_s.shape[-1])
+
+
+def _check_trace(time_s: np.ndarray, bandwidth_mbps: np.ndarray) -> None:
+    if time_s.ndim != 1 or bandwidth_mbps.ndim != 1:
+        raise ValueError(
+            f"trace: time_s and bandwidth_mbps must be 1-D, got shapes {time_s.shape} and "
+            f"{bandwidth_mbps.shape}"
+        )
+    if time_s.shape != bandwidth_mbps.shape:
+        raise ValueError(
+            f"trace: time_s and bandwidth_mbps must have the same length, got {time_s.shape[0]} "
+            f"and {bandwidth_mbps.shape[0]}"
+        )
+    if time_s.shape[0] < 1:
+        raise ValueError("trace: need at least one sample")
+    for name, x in (("time_s", time_s), ("bandwidth_mbps", bandwidth_mbps)):
+        if not np.all(np.isfinite(x)):
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
+            raise ValueError(f"trace: {name}[{i}] is {x[i]}; values must be finite")
+    if np.any(np.diff(time_s) <= 0):
+        i = int(np.flatnonzero(np.diff(time_s) <= 0)[0]) + 1
+        raise ValueError(
+            f"trace: time_s must be strictly increasing, but time_s[{i}] = {time_s[i]} <= "
+            f"time_s[{i - 1}] = {time_s[i - 1]}"
+        )
+    if np.any(bandwidth_mbps < 0):
+        i = int(np.flatnonzero(bandwidth_mbps < 0)[0])
+        raise ValueError(f"trace: bandwidth_mbps[{i}] = {bandwidth_mbps[i]} is negative")
+    if not np.any(bandwidth_mbps > 0):
+        raise ValueError(
+            "trace: bandwidth_mbps has no positive sample, so no chunk would ever download"
+        )
+
+
+def _pad_trace(
+    time_s: np.ndarray, bandwidth_mbps: np.ndarray, start: float, max_len: int
+) -> tuple[np.ndarray, np.ndarray, int, float]:
+    _check_trace(time_s, bandwidth_mbps)
+    n = time_s.shape[0]
+    if n > max_len:
+        raise ValueError(
+            f"trace: {n} samples exceed max_len = {max_len}; pass a larger max_len (or make the "
+            f"env with max_trace_len >= {n})"
+        )
+    if not math.isfinite(float(start)):
+        raise ValueError(f"trace: start must be finite, got {start!r}")
+    relative = time_s - time_s[0]
+    period = relative[-1] + 1.0
+    time = np.concatenate([relative, np.full(max_len - n, period)])
+    bw = np.concatenate([bandwidth_mbps, np.zeros(max_len - n)])
+    return time, bw, n, float(start) % period
+
+
+def load_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a trace in Pensieve's text format: ``time_seconds throughput_mbps`` per line.
+
+    Blank lines are skipped. Returns float64 ``(time_s, bandwidth_mbps)``; a malformed line or
+    an invalid trace raises ``ValueError`` naming the file (and the line).
+    """
+    path = Path(path)
+    times, bandwidths = [], []
+    with path.open() as f:
+        for lineno, line in enumerate(f, start=1):
+            fields = line.split()
+            if not fields:
+                continue
+            try:
+                if len(fields) != 2:
+                    raise ValueError
+                t, bw = float(fields[0]), float(fields[1])
+                if not (math.isfinite(t) and math.isfinite(bw)):
+                    raise ValueError
+            except ValueError:
+                raise ValueError(
+                    f"{path}, line {lineno}: expected 'time_seconds throughput_mbps' (two finite "
+                    f"numbers), got {line.rstrip()!r}"
+                ) from None
+            times.append(t)
+            bandwidths.append(bw)
+    time_s, bandwidth_mbps = np.array(times), np.array(bandwidths)
+    try:
+        _check_trace(time_s, bandwidth_mbps)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return time_s, bandwidth_mbps
+
+
+def load_trace_dir(trace_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every non-hidden file of ``trace_dir`` as a trace, ``{file name: (time_s, bw)}``, sorted."""
+    directory = Path(trace_dir)
+    if not directory.is_dir():
+        raise ValueError(f"trace_dir {str(directory)!r} does not exist or is not a folder")
+    files = sorted(p for p in directory.iterdir() if p.is_file() and not p.name.startswith("."))
+    if not files:
+        raise ValueError(f"trace_dir {str(directory)!r} holds no trace files")
+    return {p.name: load_trace(p) for p in files}
+
+
+def split_train_test(names: list[str]) -> tuple[list[int], list[int]]:
+    """Indices of the training and test traces: every fifth name in sorted order is held out."""
+    order = sorted(range(len(names)), key=lambda i: names[i])
+    test = [i for rank, i in enumerate(order) if rank % TEST_EVERY == TEST_EVERY - 1]
+    train = [i for i in order if i not in test]
+    return (train, train) if not test else (train, test)
+
+
+def load_chunk_bytes(path: str | Path = VIDEO_CHUNK_BYTES) -> np.ndarray:
+    """The video's chunk sizes, ``[num_bitrates, num_chunks]`` bytes ('#' lines are comments)."""
+    rows = [
+        [float(x) for x in line.split(",")]
+        for line in Path(path).read_text().splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
+    return np.array(rows)
+
+
+# --- trace sets --------------------------------------------------------------------------------
+def _load_trace_banks(
+    trace_dir: str, max_len: int | None
+) -> tuple[dict[str, Any], list[tuple[np.ndarray, np.ndarray]]]:
+    """Load, split and pad a folder's traces: the numpy banks and names, and the training traces
+    as loaded (for fitting the synthetic model). ``max_len=None``: ``MAX_TRACE_LEN`` or the
+    longest trace, whichever is longer."""
+    traces = load_trace_dir(trace_dir)
+    names = list(traces)
+    longest = max(len(t) for t, _ in traces.values())
+    if max_len is None:
+        max_len = max(MAX_TRACE_LEN, longest)
+    elif longest > max_len:
+        raise ValueError(
+            f"max_trace_len = {max_len} is shorter than the longest trace in {trace_dir!r} "
+            f"({longest} samples)"
+        )
+    train, test = split_train_test(names)
+
+    def bank(indices):
+        padded = [_pad_trace(*traces[names[i]], 0.0, max_len) for i in indices]
+        return {
+            "time_s": np.stack([p[0] for p in padded]),
+            "bandwidth_mbps": np.stack([p[1] for p in padded]),
+            "length": np.array([p[2] for p in padded]),
+            "start_s": np.zeros(len(padded)),
+        }
+
+    sets = {
+        "max_len": max_len,
+        "train": bank(train),
+        "test": bank(test),
+        "train_names": tuple(names[i] for i in train),
+        "test_names": tuple(names[i] for i in test),
+    }
+    return sets, [traces[names[i]] for i in train]
+
+
+def _as_inputs(bank: dict[str, np.ndarray]) -> Inputs:
+    return Inputs(
+        time_s=jnp.asarray(bank["time_s"], jnp.float32),
+        bandwidth_mbps=jnp.asarray(bank["bandwidth_mbps"], jnp.float32),
+        length=jnp.asarray(bank["length"], jnp.int32),
+        start_s=jnp.asarray(bank["start_s"], jnp.float32),
+    )
+
+
+def _sample_from_bank(key: jax.Array, bank: Inputs) -> Inputs:
+    """A uniformly drawn trace of the bank, from a uniform offset into it."""
+    k_trace, k_start = jax.random.split(key)
+    i = jax.random.randint(k_trace, (), 0, bank.length.shape[0])
+    trace = jax.tree.map(lambda x: x[i], bank)
+    period = trace.time_s[trace.length - 1] - trace.time_s[0] + 1.0
+    return trace.replace(start_s=jax.random.uniform(k_start) * period)
