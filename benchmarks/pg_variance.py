@@ -31,7 +31,8 @@ of its input-driven part (between inputs, ``idb_jax.baselines.base.input_explain
 and of the differences between rollouts of one input (within).
 
 On ``grid_world_1d`` the script also prints appendix A's closed form for its scalar policy
-(theta = 0) next to a Monte Carlo estimate (``envs.grid_world.pg_variance``).
+(theta = 0; ``envs.grid_world.pg_variance``) next to a Monte Carlo estimate from rollouts
+(``monte_carlo_pg_variance``).
 
     python benchmarks/pg_variance.py                          # load_balance_2 and grid_world_1d
     python benchmarks/pg_variance.py --envs load_balance_2 --train --checkpoints 10 \\
@@ -58,6 +59,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from envs import grid_world  # noqa: E402
+from envs.heuristics import coin_flip  # noqa: E402
 from idb_jax import TrainConfig, Trainer  # noqa: E402
 from idb_jax.baselines import make_baseline  # noqa: E402
 from idb_jax.baselines.base import (  # noqa: E402
@@ -66,6 +68,8 @@ from idb_jax.baselines.base import (  # noqa: E402
     masked_mean,
     within_input_explained_variance,
 )
+from idb_jax.returns import discounted_returns  # noqa: E402
+from idb_jax.rollout import rollout  # noqa: E402
 from idb_jax.trainer import TrainState, train_key  # noqa: E402
 
 BASELINES = ("none", "state", "group", "multi", "meta", "lstm")
@@ -274,9 +278,33 @@ def summarize(out: dict[str, np.ndarray], names: list[str], checkpoint: int) -> 
     }
 
 
+def monte_carlo_pg_variance(
+    key: jax.Array, horizon: int, gamma: float, num_episodes: int
+) -> dict[str, np.ndarray]:
+    """Samples of the one-episode estimate ``g = sum_t (a_t / 2)(G_t - b_t)`` at theta = 0,
+    under the state baseline (V = 0) and the input-dependent ``b_t = E[G_t | z]``, from
+    rollouts of the env with ``idb_jax``'s rollout and returns (``discount="return"`` convention
+    of ``envs.grid_world.pg_variance``)."""
+    env = grid_world.GridWorld1D(horizon=horizon)
+    params = env.default_params
+    policy = lambda k, obs, s: (coin_flip(k, obs, s, params), jnp.zeros(()))
+
+    def one(k):
+        kz, kr = jax.random.split(k)
+        z = env.sample_inputs(kz, params)
+        traj = rollout(env, params, policy, z, kr)
+        g = discounted_returns(traj.reward, traj.mask, gamma)
+        conditional = discounted_returns(z.z, traj.mask, gamma)  # E[G_t | z] at theta = 0
+        score = (2.0 * traj.action - 1.0) / 2.0
+        return jnp.sum(score * g), jnp.sum(score * (g - conditional))
+
+    g_state, g_input = jax.jit(jax.vmap(one))(jax.random.split(key, num_episodes))
+    return {"state": np.asarray(g_state), "input": np.asarray(g_input)}
+
+
 def appendix_a(horizon: int, gamma: float, episodes: int) -> dict:
     closed = grid_world.pg_variance(horizon, gamma)
-    samples = grid_world.monte_carlo_pg_variance(jax.random.key(0), horizon, gamma, episodes)
+    samples = monte_carlo_pg_variance(jax.random.key(0), horizon, gamma, episodes)
     return {
         "closed_form": {"state": closed["state"], "input": closed["input"]},
         "monte_carlo": {k: float(v.var()) for k, v in samples.items()},

@@ -156,30 +156,3 @@ def pg_variance(horizon: int, gamma: float, discount: str = "return") -> dict[st
     diff = 0.25 * float(np.sum(w2))
     v_input = 0.25 * float(np.sum(np.where(tp > tt, w2, 0.0)))
     return {"state": v_input + diff, "input": v_input, "difference": diff}
-
-
-def monte_carlo_pg_variance(
-    key: jax.Array, horizon: int, gamma: float, num_episodes: int
-) -> dict[str, np.ndarray]:
-    """Samples of the one-episode estimate ``g = sum_t (a_t / 2)(G_t - b_t)`` at theta = 0,
-    under the state baseline (V = 0) and the input-dependent ``b_t = E[G_t | z]``, from
-    rollouts of the env (``discount="return"`` convention of ``pg_variance``)."""
-    from envs.heuristics import coin_flip
-    from idb_jax.returns import discounted_returns
-    from idb_jax.rollout import rollout
-
-    env = GridWorld1D(horizon=horizon)
-    params = env.default_params
-    policy = lambda k, obs, s: (coin_flip(k, obs, s, params), jnp.zeros(()))
-
-    def one(k):
-        kz, kr = jax.random.split(k)
-        z = env.sample_inputs(kz, params)
-        traj = rollout(env, params, policy, z, kr)
-        g = discounted_returns(traj.reward, traj.mask, gamma)
-        conditional = discounted_returns(z.z, traj.mask, gamma)  # E[G_t | z] at theta = 0
-        score = (2.0 * traj.action - 1.0) / 2.0
-        return jnp.sum(score * g), jnp.sum(score * (g - conditional))
-
-    g_state, g_input = jax.jit(jax.vmap(one))(jax.random.split(key, num_episodes))
-    return {"state": np.asarray(g_state), "input": np.asarray(g_input)}

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import envs
+from benchmarks.pg_variance import monte_carlo_pg_variance
 from envs import grid_world
 from tests.reference import grid_world as ref
 
@@ -44,7 +45,7 @@ def test_monte_carlo_variance_matches_closed_form(horizon, gamma):
     input-dependent b = E[G_t | z], estimated from rollouts of the env with idb_jax's returns,
     against pg_variance's finite sums (appendix A)."""
     num = 40_000
-    samples = grid_world.monte_carlo_pg_variance(jax.random.key(7), horizon, gamma, num)
+    samples = monte_carlo_pg_variance(jax.random.key(7), horizon, gamma, num)
     want = grid_world.pg_variance(horizon, gamma)
     for key, sample in samples.items():
         var = sample.var()
