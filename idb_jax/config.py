@@ -8,6 +8,10 @@ bonus starts at 0.01, not 1; the value networks read the step index and fit with
 loss; the meta network's per-step bias is adapted exactly; the inner learning rate is 1e-2.
 The dataclass is also the command line of ``train.py`` (tyro): each field's comment is its
 ``--help``.
+
+This module imports nothing else of ``idb_jax``: the choices of ``algo`` and ``baseline`` are
+``Literal`` types here, equal to the keys of ``idb_jax.algos.REGISTRY`` and
+``idb_jax.baselines.REGISTRY`` (a test keeps them so).
 """
 
 from __future__ import annotations
@@ -24,7 +28,15 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+import envs  # the registry only; environments import lazily
 from envs.typecheck import check as check_type
+
+Algo = Literal["a2c", "ppo", "trpo"]
+Baseline = Literal["state", "group", "multi", "meta", "lstm"]
+ALGOS: tuple[str, ...] = typing.get_args(Algo)  # in the registry's order: the messages list them
+BASELINES: tuple[str, ...] = typing.get_args(Baseline)
+# Checked as strings by type and against the choices by ``validate``, whose message names them.
+_CHOICES = {"algo": ALGOS, "baseline": BASELINES}
 
 
 def _json_dict(args: list[str]) -> dict[str, Any]:
@@ -53,9 +65,9 @@ class TrainConfig:
     # --- what to train ---
     env: str = "load_balance"
     """Environment name (see envs.registered())."""
-    algo: str = "a2c"
+    algo: Algo = "a2c"
     """Policy-gradient algorithm: a2c, ppo or trpo."""
-    baseline: str = "state"
+    baseline: Baseline = "state"
     """Baseline: state (V(s)), group (leave-one-out mean over rollouts of the same input),
     multi (N value networks for N fixed inputs), meta (MAML meta value network), lstm
     (V(s, z_{t:}) with an LSTM over the future inputs)."""
@@ -295,7 +307,7 @@ def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
     changed = {}
     for name, hint in field_types().items():
         value = getattr(cfg, name)
-        conformed = check_type("", name, value, hint)
+        conformed = check_type("", name, value, str if name in _CHOICES else hint)
         if type(conformed) is not type(value) or conformed != value:
             changed[name] = conformed
     return changed
@@ -305,10 +317,6 @@ def validate(cfg: TrainConfig) -> None:
     """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work. The types
     are checked first (``conform_fields``), so the checks below compare numbers with numbers."""
     conform_fields(cfg)
-    import envs  # the registry only; environments import lazily
-    from idb_jax.algos import REGISTRY as ALGOS
-    from idb_jax.baselines import REGISTRY as BASELINES
-
     _check(
         cfg.env in envs.registered(),
         f"env={cfg.env!r} is not registered; choose one of: {', '.join(envs.registered())}",

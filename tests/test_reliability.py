@@ -287,6 +287,36 @@ def test_every_field_type_checked():
     assert TrainConfig.from_dict(json.loads(json.dumps(defaults.to_dict()))) == defaults
 
 
+def test_config_choices_are_the_registries():
+    """TrainConfig's ``Literal`` choices of algo and baseline (which the command line offers and
+    the messages list) are the registries' keys, in their order, so the two cannot drift; and
+    the config, like every env module, imports no other module of idb_jax."""
+    from idb_jax.algos import REGISTRY as ALGOS
+    from idb_jax.baselines import REGISTRY as BASELINES
+
+    assert typing.get_args(field_types()["algo"]) == tuple(ALGOS)
+    assert typing.get_args(field_types()["baseline"]) == tuple(BASELINES)
+    for file in [ROOT / "idb_jax" / "config.py", *sorted((ROOT / "envs").rglob("*.py"))]:
+        for node in ast.walk(ast.parse(file.read_text())):
+            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom):
+                modules = [node.module or ""]
+            assert not any(m.split(".")[0] == "idb_jax" for m in modules), (file, modules)
+
+
+def test_cli_offers_the_config_choices(capsys):
+    """train.py lists the choices of --algo and --baseline and refuses another (exit 2)."""
+    with pytest.raises(SystemExit) as exit:
+        cli.main(["--help"])
+    assert exit.value.code == 0
+    out = capsys.readouterr().out
+    assert "{a2c,ppo,trpo}" in out and "{state,group,multi,meta,lstm}" in out
+    with no_compilation(), pytest.raises(SystemExit) as exit:
+        cli.main(["--baseline", "bogus"])
+    assert exit.value.code == 2
+    assert "'bogus'" in capsys.readouterr().err
+
+
 def test_every_env_parameter_type_checked():
     """Every parameter of every registered environment's ``make_params`` (read from its
     annotations) refuses values of another type, before the environment is built."""
