@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -88,13 +89,20 @@ def report(
          f.mean(-1).std() if f.ndim > 1 else None)
         for b, f in finals.items()
     ]  # fmt: skip
-    rows += [(name, r.mean(), r.std(), None) for name, r in heuristics.items()]
+    same: dict[str, list[str]] = {}  # heuristics that score alike on every input share a row
+    for name, r in heuristics.items():
+        twin = next((n for n in same if np.array_equal(heuristics[n], r)), name)
+        same.setdefault(twin, []).append(name)
+    rows += [
+        (" = ".join(names), heuristics[n].mean(), heuristics[n].std(), None)
+        for n, names in same.items()
+    ]
     rows.sort(key=lambda r: -r[1])
     best = max((r.mean() for r in heuristics.values()), default=None)
     width = max(len(r[0]) for r in rows)
     seeds = f", {cfg.num_seeds} seeds" if cfg.num_seeds > 1 else ""
     lines = [f"test reward on {cfg.num_test_inputs} unseen input sequences of {cfg.env}{seeds}:"]
-    lines += [f"  ({caption})"]
+    lines += textwrap.wrap(f"({caption})", 96, initial_indent="  ", subsequent_indent="   ")
     seed_column = f"  {'std over seeds':>14}" if seeds else ""
     lines += [
         f"  {'':{width}}  {'mean':>14}  {'std over inputs':>15}{seed_column}  "

@@ -16,16 +16,37 @@ from idb_jax.config import TrainConfig
 from idb_jax.trainer import Trainer, evaluate_heuristics, test_key
 
 
+class Scores(dict):
+    """``{name: {"mean", "std", "returns"}}`` for the policy and each heuristic, a plain dict
+    that prints as a short table: mean and std over the test inputs, and each row's gap to the
+    best heuristic in percent of its magnitude (higher reward is better)."""
+
+    def __repr__(self) -> str:
+        rows = sorted(self.items(), key=lambda item: -item[1]["mean"])
+        best = max((v["mean"] for k, v in self.items() if k != "policy"), default=None)
+        width = max((len(k) for k in self), default=0)
+        n = len(next(iter(self.values()))["returns"]) if self else 0
+        lines = [f"test reward on {n} unseen inputs (higher is better):"]
+        lines.append(f"  {'':{width}}  {'mean':>14}  {'std':>12}  {'vs best heuristic':>17}")
+        for name, v in rows:
+            gap = f"{100 * (v['mean'] - best) / abs(best):+.1f}%" if best else "-"
+            lines.append(f"  {name:{width}}  {v['mean']:14.1f}  {v['std']:12.1f}  {gap:>17}")
+        return "\n".join(lines)
+
+    __str__ = __repr__
+
+
 def evaluate(
     cfg: TrainConfig,
     params: Any,
     num_inputs: int | None = None,
     heuristics: bool = True,
-) -> dict[str, dict[str, float]]:
+) -> Scores:
     """Mean and standard deviation of the test return of ``params`` and of the heuristics.
 
     ``params`` is ``TrainResult.params`` of a single-seed run: ``(policy_params, obs_stats)``.
-    Returns ``{"policy": {"mean": ..., "std": ..., "returns": [...]}, heuristic: {...}}``.
+    Returns ``{"policy": {"mean": ..., "std": ..., "returns": [...]}, heuristic: {...}}``, a
+    dict that prints as a table (``Scores``).
     """
     cfg = cfg if num_inputs is None else cfg.replace(num_test_inputs=num_inputs)
     trainer = Trainer(cfg)
@@ -35,10 +56,10 @@ def evaluate(
     scores = {"policy": np.asarray(run(policy_params, obs_stats, test_inputs))}
     if heuristics:
         scores.update(evaluate_heuristics(trainer, test_inputs))
-    return {
-        name: {"mean": float(r.mean()), "std": float(r.std()), "returns": r.tolist()}
+    return Scores(
+        (name, {"mean": float(r.mean()), "std": float(r.std()), "returns": r.tolist()})
         for name, r in scores.items()
-    }
+    )
 
 
-__all__ = ["evaluate", "test_key"]
+__all__ = ["Scores", "evaluate", "test_key"]

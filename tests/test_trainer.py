@@ -73,6 +73,11 @@ def test_evaluate_scores_policy_and_heuristics_on_the_same_test_inputs():
     assert set(scores) >= {"policy", "earliest_finish", "uniform_random"}
     assert all(len(s["returns"]) == 5 for s in scores.values())
     assert scores["earliest_finish"]["mean"] > scores["uniform_random"]["mean"]
+    table = repr(scores)  # prints as a table, best first, gaps to the best heuristic
+    assert table.startswith("test reward on 5 unseen inputs") and "vs best heuristic" in table
+    best = max(v["mean"] for k, v in scores.items() if k != "policy")
+    gap = 100 * (scores["uniform_random"]["mean"] - best) / abs(best)
+    assert f"{gap:+.1f}%" in table
 
 
 def test_test_inputs_come_from_a_stream_training_never_uses():
