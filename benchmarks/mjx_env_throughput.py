@@ -2,10 +2,13 @@
 standard model with the same frame skip (the cost of the physics alone).
 
 B parallel rollouts of T decisions with uniform random actions, under one ``lax.scan``;
-compiled and run once, then the best of two timed runs.
+compiled and run once, then the best of two timed runs. Several batch sizes give one table,
+one column per batch size (each compiles its own program).
 
     python benchmarks/mjx_env_throughput.py --batch 4096 --steps 100
     python benchmarks/mjx_env_throughput.py --envs walker2d_wind --bare walker2d.xml:4 --json
+    python benchmarks/mjx_env_throughput.py --envs arm7dof_tracking walker2d_wind --bare \
+        --batch 1 16 256 --steps 20
 """
 
 from __future__ import annotations
@@ -92,19 +95,40 @@ def main(argv: list[str] | None = None) -> dict:
         default=["walker2d.xml:4", "half_cheetah.xml:5"],
         help="Brax model XML:frame_skip to time as a bare MJX step",
     )
-    parser.add_argument("--batch", type=int, default=4096)
+    parser.add_argument(
+        "--batch", type=int, nargs="+", default=[4096], help="one or more batch sizes"
+    )
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    results = {}
-    for name in args.envs:
-        results[name] = bench_env(name, args.batch, args.steps)
-        print(f"{name:22} {results[name]['steps_per_s']:14,.0f} env steps/s", flush=True)
+    rows = [
+        (name, "env steps/s", lambda b, name=name: bench_env(name, b, args.steps))
+        for name in args.envs
+    ]
     for spec in args.bare:
         xml, frame_skip = spec.split(":")
-        results[f"bare:{xml}"] = bench_bare(xml, int(frame_skip), args.batch, args.steps)
-        print(f"bare {xml:17} {results[f'bare:{xml}']['steps_per_s']:14,.0f} steps/s", flush=True)
-    out = {"device": jax.devices()[0].device_kind, "batch": args.batch, "results": results}
+        rows.append(
+            (
+                f"bare:{xml}",
+                "steps/s",
+                lambda b, xml=xml, k=int(frame_skip): bench_bare(xml, k, b, args.steps),
+            )
+        )
+    print(f"{'':26}" + "".join(f"{f'batch {b}':>14}" for b in args.batch), flush=True)
+    results = {}
+    for label, unit, bench in rows:
+        results[label] = {}
+        print(f"{label:26}", end="", flush=True)
+        for b in args.batch:
+            results[label][str(b)] = bench(b)
+            print(f"{results[label][str(b)]['steps_per_s']:14,.0f}", end="", flush=True)
+        print(f"  {unit}", flush=True)
+    out = {
+        "device": jax.devices()[0].device_kind,
+        "steps": args.steps,
+        "batches": args.batch,
+        "results": results,  # label -> batch size (a string) -> measurements
+    }
     if args.json:
         print(json.dumps(out))
     return out
