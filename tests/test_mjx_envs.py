@@ -9,6 +9,7 @@ environment are marked slow.
 
 from __future__ import annotations
 
+import os
 import types
 import xml.etree.ElementTree as ET
 
@@ -382,3 +383,46 @@ def test_arm_tracks_the_replayed_target(arm):
     assert reward[0] == 0.0 and reward[1] < 0.0
     _assert_trees_equal(_row(state2, 0), _row(state, 0))
     assert env.action_size(p) == 7
+
+
+def test_arm_cannot_collide_and_mjx_gets_the_cpu_fusion_flag():
+    """No geom pair of the arm passes MuJoCo's contype/conaffinity filter, so contacts never
+    occur; and importing ``envs.mjx`` chose XLA's older CPU emitters (``physics``)."""
+    m = envs.make("arm7dof_tracking")._mj_model
+    ct, ca = m.geom_contype, m.geom_conaffinity
+    assert not np.any((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :]))
+    assert physics.CPU_FUSION_FLAG in os.environ.get("XLA_FLAGS", "").split()
+
+
+@pytest.mark.slow
+def test_arm_follows_mujoco_under_random_actions(arm):
+    """The compiled MJX arm (float32) against MuJoCo's C engine (float64) on the same model, the
+    same start and the same random actions, 20 decisions (100 physics steps): joint angles,
+    velocities and the hand agree to float32 precision, the joint limits are hit and no
+    contact occurs. Guards the compiler flag (``physics.CPU_FUSION_FLAG``): it may change how
+    XLA computes, never what."""
+    env, p = arm.env, arm.params
+    num_steps = 20
+    z = arm.inputs(3, 4)
+    trace = arm.run(z, _keys(5, 6), num_steps=num_steps, action_seed=7)
+    shape = (num_steps, 1, env.action_size(p))
+    actions = np.asarray(jax.random.uniform(jax.random.key(7), shape, minval=-1, maxval=1))
+    target = np.asarray(z.target, np.float64)
+    mj = env._mj_model
+    limited = 0
+    for row in range(BATCH):
+        d = mujoco.MjData(mj)
+        d.qpos[:] = np.asarray(trace[0][1].data.qpos[row], np.float64)
+        for t in range(num_steps):
+            d.ctrl[:] = actions[t, 0]
+            d.mocap_pos[0] = target[row, t]
+            for _ in range(p.frame_skip):
+                mujoco.mj_step(mj, d)
+                assert d.ncon == 0
+                limited += int(np.any(d.efc_type == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT))
+            data = trace[t + 1][1].data
+            # measured: at most 4e-7 rad, 1.1e-5 rad/s (speeds up to 4 rad/s), 2e-7 m
+            np.testing.assert_allclose(data.qpos[row], d.qpos, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(data.qvel[row], d.qvel, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(data.site_xpos[row], d.site_xpos, atol=1e-5)
+    assert limited > 0  # the comparison covers the constraint solver, not free motion alone

@@ -10,4 +10,11 @@ conventions:
 - actions lie in [-1, 1] per actuator;
 - episodes last ``episode_length = 1000`` decisions at most; after ``done`` a step changes
   nothing and returns reward 0 (``physics.freeze_after_done``).
+
+Importing this package adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (unless
+that flag is set there already): see ``physics.prefer_legacy_cpu_fusion``.
 """
+
+from envs.mjx import physics
+
+physics.prefer_legacy_cpu_fusion()

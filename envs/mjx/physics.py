@@ -10,6 +10,8 @@ are made of (``clipped_random_walk``), and the rule that a step after ``done`` c
 from __future__ import annotations
 
 import importlib.resources
+import os
+import warnings
 import xml.etree.ElementTree as ET
 
 import jax
@@ -18,6 +20,42 @@ import mujoco
 from mujoco import mjx
 
 from envs.base import PyTree, where_done
+
+# XLA's CPU fusion emitters (the default in jaxlib 0.10) turn MJX's kinematics, which chains one
+# rotation per body down the tree, into code whose cost grows about geometrically with the tree's
+# depth. On a 2-core CPU, one vmapped ``mjx.step`` of the 10-level pusher arm took about 0.1 s
+# at batch 1 and 6 s at batch 16, against about 2 ms for batch 16 with XLA's older emitters
+# (docs/RESULTS.md, "arm7dof_tracking on the CPU"). The flag only chooses how XLA generates CPU
+# code; GPUs ignore it.
+CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def prefer_legacy_cpu_fusion() -> bool:
+    """Add ``CPU_FUSION_FLAG`` to ``XLA_FLAGS`` unless that setting is already chosen there.
+
+    XLA reads ``XLA_FLAGS`` once, when JAX first starts a backend, so this runs when
+    ``envs.mjx`` is imported. Returns whether the flag is (or will be) in effect; warns when the
+    backend had started already, in which case set ``XLA_FLAGS`` before starting Python.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return CPU_FUSION_FLAG in flags.split()
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a JAX without it: assume not started
+        started = False
+    else:
+        started = backends_are_initialized()
+    if started:
+        warnings.warn(
+            f"JAX started before envs.mjx was imported, so XLA_FLAGS lacks {CPU_FUSION_FLAG}; "
+            "MJX models with deep body trees (arm7dof_tracking) then step ~1000x slower on the "
+            f"CPU. Set XLA_FLAGS={CPU_FUSION_FLAG} before starting Python.",
+            stacklevel=2,
+        )
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {CPU_FUSION_FLAG}".strip()
+    return True
 
 
 def brax_asset(name: str) -> ET.Element:
