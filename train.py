@@ -15,9 +15,11 @@ prints the test reward of the learned policy next to the heuristics' on the same
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 import textwrap
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -209,6 +211,8 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import jax
+
     import envs
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
@@ -220,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         read_sweep,
         sweep_from_settings,
     )
-    from idb_jax.sharding import maybe_initialize_distributed
+    from idb_jax.sharding import maybe_initialize_distributed, plan
     from idb_jax.trainer import TrainingDiverged, check_sweep
 
     argv = sys.argv[1:] if argv is None else argv
@@ -246,12 +250,17 @@ def main(argv: list[str] | None = None) -> int:
             elif run.run_dir is not None:
                 run_dirs[baseline] = run.run_dir / baseline if run.compare else run.run_dir
             else:
-                run_dirs[baseline] = default_run_dir(c, run.runs_root)
+                run_dirs[baseline] = default_run_dir(c, run.runs_root, sweep=bool(sweep))
             check_writable(run_dirs[baseline])  # and its checkpoints/
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     maybe_initialize_distributed()
+    if len(jax.devices()) > 1:  # say how the run is spread (train() warns if it cannot be)
+        members = cfg.num_seeds * math.prod(len(v) for v in sweep.values())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            print(f"devices: {plan(cfg, members=members).describe(members, cfg.num_inputs)}")
     results = {}
     for baseline, c in configs.items():
         run_dir = run_dirs[baseline]

@@ -43,14 +43,15 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
 )
 
 
-def default_run_dir(cfg: TrainConfig, root: str | Path = "runs") -> Path:
-    """Create and return a new run folder ``ROOT/ENV-ALGO-BASELINE-DATE-TIME``. The folder is
+def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = False) -> Path:
+    """Create and return a new run folder ``ROOT/ENV-ALGO-BASELINE-DATE-TIME`` (with ``-sweep``
+    after the baseline for a sweep, ``ROOT/ENV-ALGO-BASELINE-sweep-DATE-TIME``). The folder is
     made atomically (``mkdir`` without ``exist_ok``), and a name another run took first, even
     in the same second, moves on to the next suffix (``-2``, ``-3``, ...): runs started
     together by a sweep launcher each get their own folder."""
     root = Path(root)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    name = f"{cfg.env}-{cfg.algo}-{cfg.baseline}-{stamp}"
+    name = f"{cfg.env}-{cfg.algo}-{cfg.baseline}{'-sweep' if sweep else ''}-{stamp}"
     suffixes = itertools.chain([""], (f"-{i}" for i in itertools.count(2)))
     try:
         root.mkdir(parents=True, exist_ok=True)

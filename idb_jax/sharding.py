@@ -45,6 +45,20 @@ class Plan:
     def num_devices(self) -> int:
         return 1 if self.mesh is None else self.mesh.size
 
+    def describe(self, members: int, num_inputs: int) -> str:
+        """One line for the user: which devices, and what each one runs."""
+        if self.mesh is None:
+            return f"one device ({jax.devices()[0]})"
+        devices = ", ".join(str(d) for d in self.mesh.devices.flat)
+        if self.axis == "seeds":
+            share = f"{members} seeds (x sweep settings), {members // self.num_devices} per device"
+        else:
+            share = (
+                f"each seed's {num_inputs} input sequences and their rollouts, "
+                f"{num_inputs // self.num_devices} per device"
+            )
+        return f"{self.num_devices} devices ({devices}): {share}"
+
     def place_state(self, state: Any) -> Any:
         """Put a (seed-stacked) train state on the mesh."""
         if self.mesh is None:

@@ -10,13 +10,15 @@ import tempfile
 # optimization passes) is the suite's cost. Optimization level 0 compiles them about twice as
 # fast. Set before JAX starts its backend, so every xdist worker and subprocess inherits it; a
 # level the user set in XLA_FLAGS is kept.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
-    ).strip()
+# The MJX envs add --xla_cpu_use_fusion_emitters=false when envs.mjx.physics is imported
+# (envs/mjx/physics.py says why); a test module that starts JAX at import would come first, so
+# the session sets it here too.
+for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
 from idb_jax import TrainConfig  # noqa: E402
 

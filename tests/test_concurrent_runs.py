@@ -8,8 +8,6 @@ import sys
 import threading
 from pathlib import Path
 
-import pytest
-
 from idb_jax import train
 from idb_jax.runs import default_run_dir
 from tests.conftest import tiny_config
@@ -36,9 +34,12 @@ def test_default_run_dir_in_the_same_second(tmp_path, monkeypatch):
     base = "load_balance_2-a2c-state-20270101-000000"
     assert sorted(p.name for p in folders) == sorted([base] + [f"{base}-{i}" for i in range(2, 17)])
     assert all(p.is_dir() for p in folders)
+    sweep = default_run_dir(cfg, tmp_path / "runs", sweep=True)  # a sweep's folder says so
+    assert sweep.name == "load_balance_2-a2c-state-sweep-20270101-000000"
 
 
-@pytest.mark.slow  # 8 processes on 2 cores: a minute or two, mostly each one's tracing
+# 8 processes on 2 cores: about a minute, mostly each one's tracing; in the default run, as the
+# only check of runs started together
 def test_concurrent_run_folders(tmp_path):
     """PROCESSES train.py runs started together into one runs/ root (two seeds, four runs
     each): PROCESSES folders, each with the logs of the same run made alone, byte for byte."""

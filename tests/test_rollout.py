@@ -113,7 +113,10 @@ def test_early_exit_gives_the_scans_valid_steps(toy, every):
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(early), strict=True):
         a, b = np.asarray(a), np.asarray(b)
         m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim)).astype(bool)
-        np.testing.assert_array_equal(np.where(m, a, 0), b)  # equal valid, zero masked
+        # Equal valid steps, zero masked ones. Bit for bit at XLA's default optimization level;
+        # the tests compile at level 0 (conftest), where the scan and the chunked loop may
+        # round a float32 differently in the last place.
+        np.testing.assert_allclose(np.where(m, a, 0), b, rtol=1e-6, atol=1e-6)
 
 
 def test_the_loop_stops_once_every_episode_has_ended(toy):

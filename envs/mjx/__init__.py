@@ -11,10 +11,8 @@ conventions:
 - episodes last ``episode_length = 1000`` decisions at most; after ``done`` a step changes
   nothing and returns reward 0 (``physics.freeze_after_done``).
 
-Importing this package adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (unless
-that flag is set there already): see ``physics.prefer_legacy_cpu_fusion``.
+Importing any of these environments (``envs.mjx.physics``) adds
+``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (unless that flag is set there
+already): see ``physics.prefer_legacy_cpu_fusion``. This package itself imports nothing, so
+``envs.registered()`` and the non-MJX environments leave XLA's flags alone.
 """
-
-from envs.mjx import physics
-
-physics.prefer_legacy_cpu_fusion()

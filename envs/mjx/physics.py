@@ -58,6 +58,9 @@ def prefer_legacy_cpu_fusion() -> bool:
     return True
 
 
+prefer_legacy_cpu_fusion()  # on import: before any MJX program compiles
+
+
 def brax_asset(name: str) -> ET.Element:
     """The root element of one of the MJCF models bundled with Brax (``walker2d.xml``...).
 
