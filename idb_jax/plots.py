@@ -36,16 +36,16 @@ def learning_curves(
     ``zoom_past_first`` fits the y axis to the tests after the first one (and the heuristics),
     so that an untrained policy's far-off first score does not flatten the curves; the first
     segment then leaves the plot."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(8.0, 4.2))
     for name, (x, y) in curves.items():
         y = np.atleast_2d(y)
         mean, std = y.mean(0), y.std(0)
         color = COLORS.get(name)
         ax.plot(x, mean, label=name, color=color, lw=1.8)
         ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, lw=0)
-    styles = ["--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1))]
-    for i, (name, value) in enumerate(heuristics.items()):
-        ax.axhline(value, color="0.35", ls=styles[i % len(styles)], lw=1.0, label=name)
+    for i, (label, value) in enumerate(heuristic_lines(heuristics)):
+        color, style = HEURISTIC_STYLES[i % len(HEURISTIC_STYLES)]
+        ax.axhline(value, color=color, ls=style, lw=1.1, label=label)
     if zoom_past_first:
         later = [np.atleast_2d(y).mean(0)[1:] for _, y in curves.values()]
         later = np.concatenate([*later, np.asarray(list(heuristics.values()), float)])
@@ -57,9 +57,30 @@ def learning_curves(
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))  # off the curves
     fig.tight_layout()
     return _save(fig, path)
+
+
+# Heuristic lines: a colour and a dash pattern each, apart from the learned curves' solid colours.
+HEURISTIC_STYLES = [
+    ("0.15", "--"),
+    ("tab:brown", ":"),
+    ("0.45", "-."),
+    ("tab:pink", (0, (5, 1))),
+    ("tab:cyan", (0, (3, 1, 1, 1))),
+    ("0.65", (0, (1, 2))),
+]
+
+
+def heuristic_lines(heuristics: Mapping[str, float]) -> list[tuple[str, float]]:
+    """One ``(label, value)`` per distinct score: heuristics that score the same (e.g. least
+    work left and earliest finish on equal servers) share a line labelled with every name,
+    instead of hiding under one another."""
+    lines: dict[float, list[str]] = {}
+    for name, value in heuristics.items():
+        lines.setdefault(float(value), []).append(name)
+    return [(" = ".join(names), value) for value, names in lines.items()]
 
 
 def policy_grid(trainer, params, size: int = 41) -> tuple[np.ndarray, list[float]]:
