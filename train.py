@@ -69,17 +69,14 @@ class Command:
     run: Annotated[RunOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=RunOptions)
 
 
-def relative(mean: float, reference: float) -> str:
-    """How much higher ``mean`` is than ``reference``, in percent of ``|reference|``."""
-    return f"{100 * (mean - reference) / abs(reference):+.1f}%" if reference else "-"
-
-
 def report(
     cfg: TrainConfig, results: dict, caption: str = "total reward (higher is better)"
 ) -> str:
     """The final test reward of every trained baseline (``{baseline: result}``) and every
     heuristic on the same unseen inputs, best first, each relative to the best heuristic;
     with two baselines or more, paired comparisons of each against the first."""
+    from idb_jax.evaluate import gap
+
     finals = {
         b: np.asarray(r.evaluations["test_return"])[..., -1, :] for b, r in results.items()
     }  # [seeds, inputs] or [inputs]
@@ -114,14 +111,14 @@ def report(
         line = f"  {name:{width}}  {mean:14.1f}  {std:15.1f}"
         if seeds:
             line += f"  {seed_std:14.1f}" if seed_std is not None else f"  {'':14}"
-        lines.append(line + f"  {relative(mean, best) if best is not None else '-':>17}")
+        lines.append(line + f"  {gap(mean, best):>17}")
     first, *others = finals
     for b in others:
         # paired: the same test inputs (and seeds) for both, so compare input by input
         mine, theirs = finals[first].reshape(-1), finals[b].reshape(-1)
         wins = int((mine > theirs).sum())
         lines += [
-            f"  {first} vs {b}: {relative(mine.mean(), theirs.mean())} mean test reward, "
+            f"  {first} vs {b}: {gap(mine.mean(), theirs.mean())} mean test reward, "
             f"better on {wins} of {mine.size} (seed, input) pairs, median difference "
             f"{np.median(mine - theirs):+.1f}"
         ]

@@ -10,6 +10,7 @@ rollouts. All baselines run in the same process, one after the other, so their r
 
     python benchmarks/train_throughput.py                       # load_balance, all baselines
     python benchmarks/train_throughput.py --baselines state meta --num-seeds 8 --json
+    python benchmarks/train_throughput.py --baselines state meta --set meta_step_head=false
 """
 
 from __future__ import annotations
@@ -73,8 +74,25 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--num-inputs", type=int, default=4)
     parser.add_argument("--rollouts-per-input", type=int, default=4)
     parser.add_argument("--unroll", type=int, default=1)
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="TrainConfig fields for every baseline, VALUE as JSON, e.g. meta_step_head=false "
+        "inner_sample_steps=64 (state, measured alongside, gets them too)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     args = parser.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            overrides[field.replace("-", "_")] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[field.replace("-", "_")] = value  # a plain string
 
     results = {}
     for baseline in args.baselines:
@@ -86,6 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
             num_inputs=args.num_inputs,
             rollouts_per_input=args.rollouts_per_input,
             unroll=args.unroll,
+            **overrides,
         )
         results[baseline] = measure(cfg, args.iterations, args.repeats)
         print(f"  measured {baseline}", file=sys.stderr, flush=True)
@@ -110,6 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
         "device": device.device_kind,
         "num_seeds": args.num_seeds,
         "rollouts_per_iteration": args.num_inputs * args.rollouts_per_input,
+        "overrides": overrides,
         "baselines": results,
     }
     if args.json:

@@ -16,6 +16,11 @@ from idb_jax.config import TrainConfig
 from idb_jax.trainer import Trainer, evaluate_heuristics, test_key
 
 
+def gap(mean: float, reference: float | None) -> str:
+    """How much higher ``mean`` is than ``reference``, in percent of ``|reference|``."""
+    return f"{100 * (mean - reference) / abs(reference):+.1f}%" if reference else "-"
+
+
 class Scores(dict):
     """``{name: {"mean", "std", "returns"}}`` for the policy and each heuristic, a plain dict
     that prints as a short table: mean and std over the test inputs, and each row's gap to the
@@ -29,8 +34,9 @@ class Scores(dict):
         lines = [f"test reward on {n} unseen inputs (higher is better):"]
         lines.append(f"  {'':{width}}  {'mean':>14}  {'std':>12}  {'vs best heuristic':>17}")
         for name, v in rows:
-            gap = f"{100 * (v['mean'] - best) / abs(best):+.1f}%" if best else "-"
-            lines.append(f"  {name:{width}}  {v['mean']:14.1f}  {v['std']:12.1f}  {gap:>17}")
+            lines.append(
+                f"  {name:{width}}  {v['mean']:14.1f}  {v['std']:12.1f}  {gap(v['mean'], best):>17}"
+            )
         return "\n".join(lines)
 
     __str__ = __repr__
@@ -62,4 +68,4 @@ def evaluate(
     )
 
 
-__all__ = ["Scores", "evaluate", "test_key"]
+__all__ = ["Scores", "evaluate", "gap", "test_key"]

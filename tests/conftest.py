@@ -10,16 +10,17 @@ import tempfile
 # optimization passes) is the suite's cost. Optimization level 0 compiles them about twice as
 # fast. Set before JAX starts its backend, so every xdist worker and subprocess inherits it; a
 # level the user set in XLA_FLAGS is kept.
-# The MJX envs add --xla_cpu_use_fusion_emitters=false when envs.mjx.physics is imported
-# (envs/mjx/physics.py says why); a test module that starts JAX at import would come first, so
-# the session sets it here too.
-for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
-    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
 
+# The MJX envs' XLA flag (envs/mjx/physics.py says why) is added when that module is imported:
+# here, before a test module that starts JAX at import could come first.
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+import envs.mjx.physics  # noqa: E402, F401
 from idb_jax import TrainConfig  # noqa: E402
 
 TINY_ENVS = {
