@@ -10,6 +10,7 @@ prints the test reward of the learned policy next to the heuristics' on the same
     python train.py --config my.json --seed 7                  # run it, overriding a field
     python train.py --resume runs/load_balance-a2c-meta-...    # continue a stopped run
     python train.py --baseline meta --compare state            # two baselines, one table
+    python train.py --preset abr --num-seeds 3                 # an env's tuned settings
 """
 
 from __future__ import annotations
@@ -56,6 +57,10 @@ class RunOptions:
     """FIELD=V1,V2,... (repeatable): train every combination of these values x --num-seeds
     seeds in one program, e.g. --sweep entropy_start=1,0.1 learning_rate=1e-3,3e-4. Fields:
     learning rates, entropy_start/end, ppo_clip, trpo_max_kl, trpo_cg_damping."""
+    test_trace_dir: Path | None = None
+    """abr: test on every trace of this folder (Pensieve's format: one 'seconds Mbps' line
+    per sample) instead of the held-out Norway traces; the heuristics on the same sessions.
+    Sets env_kwargs' test_trace_dir, so config.json records it."""
     compare: tuple[str, ...] = ()
     """Also train these baselines after --baseline, one after another, with the same config,
     seeds, training inputs and test inputs, each in a run folder of its own (under --run-dir
@@ -172,14 +177,27 @@ def compared_configs(cfg: TrainConfig, run: RunOptions) -> dict[str, TrainConfig
     return configs
 
 
+def description() -> str:
+    from idb_jax.presets import PRESETS
+
+    listed = "\n".join(f"    {name:20s} {p.description}" for name, p in PRESETS.items())
+    return f"{__doc__}\nPresets (--preset NAME; idb_jax/presets.py):\n{listed}\n"
+
+
 def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     """Flags over a config file (or a resumed run's config) over the defaults; checks that
     a resume changes nothing but ``num_iterations``."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config", type=Path)
     pre.add_argument("--resume", type=Path)
+    pre.add_argument("--preset")
     known, _ = pre.parse_known_args(argv)
     base = TrainConfig()
+    if known.preset is not None and known.config is not None:
+        raise ValueError(
+            "--preset and --config both give a whole starting config; give one (a config "
+            "file saved from a preset records it: python train.py --preset NAME --save-config F)"
+        )
     if known.resume is not None:
         config = known.resume / "config.json"
         if not config.is_file():
@@ -187,7 +205,9 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
         base = TrainConfig.load(config)
     elif known.config is not None:
         base = TrainConfig.load(known.config)
-    cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=__doc__)
+    elif known.preset is not None:
+        base = TrainConfig.from_preset(known.preset)  # a ValueError names the presets
+    cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=description())
     cfg, run = cmd.cfg, cmd.run
     if run.resume is not None:
         changed = {k: v for k, v in base.differences(cfg).items() if k != "num_iterations"}
@@ -204,6 +224,15 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
             )
     if run.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {run.checkpoint_every}")
+    if run.test_trace_dir is not None:
+        if cfg.env != "abr":
+            raise ValueError(f"--test-trace-dir is for --env abr (traces), not {cfg.env}")
+        if not run.test_trace_dir.is_dir():
+            raise ValueError(f"--test-trace-dir {run.test_trace_dir}: no such folder")
+        if run.resume is not None:
+            raise ValueError("--test-trace-dir with --resume would change the run's test set")
+        env_kwargs = {**cfg.env_kwargs, "test_trace_dir": str(run.test_trace_dir)}
+        cfg = cfg.replace(env_kwargs=env_kwargs)
     return cfg, run
 
 

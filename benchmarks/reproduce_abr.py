@@ -12,8 +12,9 @@ baseline's final test QoE with its gain over the state baseline and over robustM
     python benchmarks/reproduce_abr.py --quick --seeds 2   # 200 iterations of 48-chunk videos
     python benchmarks/reproduce_abr.py                      # 10,000 iterations, 490 chunks
 
-The entropy weight decays from 1 (``--entropy-start``) to 0.001 over the run's iterations
-(``--entropy-decay-iterations``; the paper: over 10,000).
+The hyperparameters are the ``abr`` preset's (``idb_jax.presets``); ``--entropy-start`` and
+``--entropy-decay-iterations`` override its entropy schedule (the paper: from 1 to 0.001 over
+10,000 iterations).
 """
 
 from __future__ import annotations
@@ -144,11 +145,12 @@ def main(argv: list[str] | None = None) -> dict:
         "--input-source", default="train", choices=("train", "synthetic"), help="training inputs"
     )
     parser.add_argument(
-        "--entropy-start", type=float, default=1.0, help="entropy weight at the start (paper: 1)"
-    )
+        "--entropy-start", type=float, default=None,
+        help="entropy weight at the start (default: the preset's; paper: 1)",
+    )  # fmt: skip
     parser.add_argument(
         "--entropy-decay-iterations", type=int, default=None,
-        help="iterations of the linear decay to 0.001 (default: the run's own)",
+        help="iterations of the entropy's linear decay (default: the preset's)",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="200 iterations of 48-chunk videos")

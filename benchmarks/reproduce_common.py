@@ -11,20 +11,25 @@ from idb_jax import TrainConfig, Trainer, TrainResult, train
 
 
 def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> TrainConfig:
-    """The paper's A2C for one baseline, ``args.seeds`` seeds, the entropy decayed over the
-    run's own iterations, tested on 100 unseen inputs every ``args.eval_every`` iterations."""
-    return TrainConfig(
-        env=env,
+    """The env's preset (``idb_jax.presets``) for one baseline: ``args.seeds`` seeds, tested on
+    100 unseen inputs every ``args.eval_every`` iterations; ``args.entropy_start``,
+    ``args.entropy_decay_iterations`` and ``args.eval_mode`` override the preset's where given
+    (not None)."""
+    overrides = {
+        name: getattr(args, name)
+        for name in ("entropy_start", "entropy_decay_iterations", "eval_mode")
+        if getattr(args, name, None) is not None
+    }
+    return TrainConfig.from_preset(
+        env,
         env_kwargs=env_kwargs,
         baseline=baseline,
         seed=args.seed,
         num_seeds=args.seeds,
         num_iterations=args.iterations,
         eval_every=args.eval_every,
-        entropy_start=getattr(args, "entropy_start", 1.0),
-        entropy_decay_iterations=getattr(args, "entropy_decay_iterations", None) or args.iterations,
         num_test_inputs=100,
-        eval_mode=getattr(args, "eval_mode", "sample"),
+        **overrides,
     )
 
 

@@ -11,7 +11,8 @@ number, one PNG per figure, and for ``load_balance_2`` the policy heatmap of fig
     python benchmarks/reproduce_load_balance.py --quick            # minutes on a laptop CPU
     python benchmarks/reproduce_load_balance.py                    # the paper's 10,000 iterations
 
-The entropy weight decays from 1 to 0.001 over the run's iterations (the paper: over 10,000).
+The hyperparameters are each env's preset (``idb_jax.presets``); ``--entropy-start`` overrides
+the preset's entropy weight at the start (the paper: 1, decayed to 0.001 over 10,000 iterations).
 """
 
 from __future__ import annotations
@@ -93,7 +94,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--iterations", type=int, default=10_000)
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--num-jobs", type=int, default=None, help="episode length override")
-    parser.add_argument("--eval-mode", choices=("sample", "greedy"), default="sample")
+    parser.add_argument("--eval-mode", choices=("sample", "greedy"), default=None)
+    parser.add_argument(
+        "--entropy-start", type=float, default=None, help="default: the preset's; paper: 1"
+    )
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="300 iterations of 100-job episodes")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")

@@ -10,7 +10,8 @@ from the test stream that training never draws from. Writes ``<out>/mujoco_<algo
 with every number and ``<out>/mujoco_<algo>_<env>.png`` (mean over seeds, one standard
 deviation shaded; no heuristics: the MuJoCo tasks have none).
 
-Hyperparameters, from the paper's experiment details (appendix K): gamma 0.99, GAE off
+Hyperparameters: the env's preset (``idb_jax.presets``), from the paper's experiment details
+(appendix K): gamma 0.99, GAE off
 (lambda = 1), a 128-64 ReLU policy (and value networks of the same shape), value learning rate
 1e-3, TRPO's KL bound 0.01, the meta baseline as for the discrete environments (5 inner SGD
 steps; ``TrainConfig``'s inner learning rate, see its field). As in OpenAI baselines' TRPO and
@@ -81,19 +82,22 @@ SETTINGS = (
 )
 
 
-# What benchmarks/reproduce_paper_scale.py sets for each run itself; --print-train-args gives
-# every other field that mujoco_config sets away from TrainConfig's defaults as train.py flags.
-# benchmarks/mujoco_figures.sh takes its flags from there, so the two entry points share one
-# copy of the paper's settings.
-PER_RUN_FIELDS = ("env", "env_kwargs", "baseline", "num_seeds", "num_iterations", "eval_every")
+# What benchmarks/reproduce_paper_scale.py sets for each run itself (it starts each run from the
+# env's preset); --print-train-args gives every other field that mujoco_config sets away from
+# the preset's values as train.py flags. benchmarks/mujoco_figures.sh takes its flags from
+# there, so the two entry points share the preset's copy of the paper's settings.
+PER_RUN_FIELDS = (
+    "preset", "env", "env_kwargs", "baseline", "num_seeds", "num_iterations", "eval_every"
+)  # fmt: skip
 
 
 def train_flags(cfg: TrainConfig) -> list[str]:
-    """The fields of ``cfg`` that differ from ``TrainConfig()``'s, but for ``PER_RUN_FIELDS``,
-    as train.py flags (``--field-name value``; a sequence as several values; a bool as
-    ``--field`` or ``--no-field``)."""
+    """The fields of ``cfg`` that differ from its preset's (``TrainConfig()``'s without one),
+    but for ``PER_RUN_FIELDS``, as train.py flags (``--field-name value``; a sequence as
+    several values; a bool as ``--field`` or ``--no-field``)."""
+    base = TrainConfig.from_preset(cfg.preset) if cfg.preset else TrainConfig()
     flags: list[str] = []
-    for name, (_, value) in TrainConfig().differences(cfg).items():
+    for name, (_, value) in base.differences(cfg).items():
         if name in PER_RUN_FIELDS:
             continue
         flag = "--" + name.replace("_", "-")
@@ -106,11 +110,26 @@ def train_flags(cfg: TrainConfig) -> list[str]:
     return flags
 
 
+# command-line options that override the preset's field of the same meaning where given
+PRESET_OVERRIDES = {
+    "ppo_epochs": "ppo_epochs",
+    "ppo_minibatches": "ppo_minibatches",
+    "ppo_learning_rate": "learning_rate",
+    "hidden": "hidden_sizes",
+}
+
+
 def mujoco_config(baseline: str, args) -> TrainConfig:
-    """The paper's TRPO or PPO setup for the MuJoCo tasks, for one baseline."""
+    """The env's preset (``idb_jax.presets``: the paper's TRPO, and PPO for figure 7) for one
+    baseline, with this script's sizes."""
     env_kwargs = {} if args.episode_length is None else {"episode_length": args.episode_length}
-    return TrainConfig(
-        env=args.env,
+    overrides = {
+        field: tuple(value) if isinstance(value, list) else value
+        for option, field in PRESET_OVERRIDES.items()
+        if (value := getattr(args, option)) is not None
+    }
+    return TrainConfig.from_preset(
+        args.env,
         env_kwargs=env_kwargs,
         algo=args.algo,
         baseline=baseline,
@@ -120,21 +139,10 @@ def mujoco_config(baseline: str, args) -> TrainConfig:
         eval_every=args.eval_every,
         num_inputs=args.num_inputs,
         rollouts_per_input=args.rollouts_per_input,
-        gamma=0.99,
-        gae_lambda=1.0,
-        hidden_sizes=tuple(args.hidden),
-        value_learning_rate=1e-3,
-        trpo_max_kl=0.01,
-        learning_rate=args.ppo_learning_rate,
-        ppo_clip=0.2,
-        ppo_epochs=args.ppo_epochs,
-        ppo_minibatches=args.ppo_minibatches,
-        entropy_start=0.0,
-        entropy_end=0.0,
-        normalize_advantages=True,
         num_value_networks=10,
         num_test_inputs=args.num_test_inputs,
         unroll=args.unroll,
+        **overrides,
     )
 
 
@@ -258,10 +266,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--rollouts-per-input", type=int, default=4, help="k: rollouts each")
     parser.add_argument("--episode-length", type=int, default=None, help="env default: 1000")
     parser.add_argument("--num-test-inputs", type=int, default=100)
-    parser.add_argument("--ppo-epochs", type=int, default=10)
-    parser.add_argument("--ppo-minibatches", type=int, default=32)
-    parser.add_argument("--ppo-learning-rate", type=float, default=3e-4)
-    parser.add_argument("--hidden", type=int, nargs="+", default=[128, 64])
+    # None: the preset's (10, 32, 3e-4 and 128 64)
+    parser.add_argument("--ppo-epochs", type=int, default=None)
+    parser.add_argument("--ppo-minibatches", type=int, default=None)
+    parser.add_argument("--ppo-learning-rate", type=float, default=None)
+    parser.add_argument("--hidden", type=int, nargs="+", default=None)
     parser.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of rollouts")
     parser.add_argument("--fresh", action="store_true", help="do not extend an earlier JSON")
     parser.add_argument(

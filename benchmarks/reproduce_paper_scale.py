@@ -4,8 +4,10 @@ optionally a sweep of the entropy schedule, each baseline as its own ``train.py`
 folder.
 
     python benchmarks/reproduce_paper_scale.py --time-limit 540    # call again to continue
-    python benchmarks/reproduce_paper_scale.py --env walker2d_wind --sweep \
-        --train-args "--algo trpo --gamma 0.99 --hidden-sizes 128 64" --root runs/walker_trpo
+    python benchmarks/reproduce_paper_scale.py --env walker2d_wind --sweep --root runs/walker
+
+Each run starts from its env's preset (``train.py --preset ENV``: ``idb_jax.presets``, which
+for the walker is figure 4's TRPO); ``--train-args`` adds flags on top.
 
 Runs that are not finished when ``--time-limit`` seconds have passed are stopped (their
 last checkpoint stays); calling the script again resumes them from it (with a larger
@@ -41,13 +43,12 @@ def command(args, baseline: str, run_dir: Path) -> list[str]:
                 "--num-iterations", str(args.iterations), "--progress", "lines"]  # fmt: skip
     cmd = [
         sys.executable, str(ROOT / "train.py"),
-        "--env", args.env,
+        "--preset", args.env,
         "--env-kwargs", args.env_kwargs,
         "--baseline", baseline,
         "--num-seeds", str(args.seeds),
         "--num-iterations", str(args.iterations),
         "--eval-every", str(args.eval_every),
-        "--entropy-decay-iterations", str(args.iterations),
         "--run-dir", str(run_dir),
         "--checkpoint-every", "1",
         "--progress", "lines",
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
                    help="train.py --sweep items (none: the paper's schedule alone)")  # fmt: skip
     p.add_argument("--train-args", default="",
                    help="more train.py flags for new runs, one string, e.g. "
-                        "'--algo trpo --gamma 0.99 --hidden-sizes 128 64'")  # fmt: skip
+                        "'--algo ppo --num-inputs 8'")  # fmt: skip
     p.add_argument("--root", type=Path, default=Path("runs/paper_scale"))
     p.add_argument("--time-limit", type=float, default=float("inf"), help="seconds")
     p.add_argument("--memory-fraction", type=float, default=None,

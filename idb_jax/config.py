@@ -33,10 +33,22 @@ from envs.typecheck import check as check_type
 
 Algo = Literal["a2c", "ppo", "trpo"]
 Baseline = Literal["state", "group", "multi", "meta", "lstm"]
+# One preset per environment, named after it (``idb_jax.presets`` holds their values).
+Preset = Literal[
+    "load_balance",
+    "load_balance_2",
+    "grid_world_1d",
+    "abr",
+    "walker2d_wind",
+    "walker2d_wind_pomdp",
+    "halfcheetah_tiles",
+    "arm7dof_tracking",
+]
+PRESETS_NAMES: tuple[str, ...] = typing.get_args(Preset)
 ALGOS: tuple[str, ...] = typing.get_args(Algo)  # in the registry's order: the messages list them
 BASELINES: tuple[str, ...] = typing.get_args(Baseline)
 # Checked as strings by type and against the choices by ``validate``, whose message names them.
-_CHOICES = {"algo": ALGOS, "baseline": BASELINES}
+_CHOICES = {"algo": str, "baseline": str, "preset": str | None}
 
 
 def _json_dict(args: list[str]) -> dict[str, Any]:
@@ -63,6 +75,9 @@ _JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
 @dataclass(frozen=True)
 class TrainConfig:
     # --- what to train ---
+    preset: Preset | None = None
+    """Start from this environment's hyperparameters (idb_jax.presets; sets --env too); other
+    flags override them. Recorded in config.json."""
     env: str = "load_balance"
     """Environment name (see envs.registered())."""
     algo: Algo = "a2c"
@@ -212,6 +227,14 @@ class TrainConfig:
     def rollouts_per_iteration(self) -> int:
         return self.num_inputs * self.rollouts_per_input
 
+    @classmethod
+    def from_preset(cls, name: str, **overrides: Any) -> TrainConfig:
+        """The preset ``name``'s fields (``idb_jax.presets``), then ``overrides`` on top:
+        ``TrainConfig.from_preset("abr", num_seeds=3)``."""
+        from idb_jax.presets import from_preset
+
+        return from_preset(name, **overrides)
+
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
@@ -307,7 +330,7 @@ def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
     changed = {}
     for name, hint in field_types().items():
         value = getattr(cfg, name)
-        conformed = check_type("", name, value, str if name in _CHOICES else hint)
+        conformed = check_type("", name, value, _CHOICES.get(name, hint))
         if type(conformed) is not type(value) or conformed != value:
             changed[name] = conformed
     return changed
@@ -320,6 +343,10 @@ def validate(cfg: TrainConfig) -> None:
     _check(
         cfg.env in envs.registered(),
         f"env={cfg.env!r} is not registered; choose one of: {', '.join(envs.registered())}",
+    )
+    _check(
+        cfg.preset is None or cfg.preset in PRESETS_NAMES,
+        f"preset={cfg.preset!r} is unknown; choose one of: {', '.join(PRESETS_NAMES)}",
     )
     _check(cfg.algo in ALGOS, f"algo={cfg.algo!r} is unknown; choose one of: {', '.join(ALGOS)}")
     _check(

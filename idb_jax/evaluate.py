@@ -47,14 +47,20 @@ def evaluate(
     params: Any,
     num_inputs: int | None = None,
     heuristics: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> Scores:
     """Mean and standard deviation of the test return of ``params`` and of the heuristics.
 
     ``params`` is ``TrainResult.params`` of a single-seed run: ``(policy_params, obs_stats)``.
+    ``env_kwargs`` change the environment's parameters for the test alone (on top of
+    ``cfg.env_kwargs``), e.g. ``{"test_trace_dir": "traces/fcc"}`` to test an ``abr`` policy
+    on another trace set.
     Returns ``{"policy": {"mean": ..., "std": ..., "returns": [...]}, heuristic: {...}}``, a
     dict that prints as a table (``Scores``).
     """
     cfg = cfg if num_inputs is None else cfg.replace(num_test_inputs=num_inputs)
+    if env_kwargs:
+        cfg = cfg.replace(env_kwargs={**cfg.env_kwargs, **env_kwargs})
     trainer = Trainer(cfg)
     test_inputs = trainer.test_inputs()
     policy_params, obs_stats = params

@@ -31,10 +31,13 @@ TINY_ENVS = {
 }
 
 
-def tiny_config(env: str = "load_balance_2", **changes) -> TrainConfig:
-    base = dict(
-        env=env,
-        env_kwargs=TINY_ENVS.get(env, {}),
+def tiny_config(env: str = "load_balance_2", preset: str | None = None, **changes) -> TrainConfig:
+    """Small shapes for ``env``; with ``preset``, on top of that preset's fields (and env)."""
+    from idb_jax.presets import preset_fields
+
+    base = preset_fields(preset) | {"preset": preset} if preset else {"env": env}
+    base.update(
+        env_kwargs=TINY_ENVS.get(base["env"], {}),
         num_iterations=4,
         eval_every=2,
         num_inputs=2,

@@ -574,3 +574,71 @@ def test_jit_vmap_over_inputs():
         np.testing.assert_allclose(reward[i], reward_i, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(info["wall_time_s"][i], info_i["wall_time_s"], rtol=1e-5)
     assert math.isfinite(float(jnp.sum(reward)))
+
+
+# --- per-session statistics and other test trace sets ---------------------------------------------
+def test_session_stats_match_the_steps_info():
+    """``session_stats`` reads rebuffering back from the reward; the step's own info agrees."""
+    from envs.abr.sessions import session_stats, session_table
+
+    inputs = ENV.test_traces(PARAMS)
+    inputs = jax.tree.map(lambda x: x[:3], inputs)
+    actions = np.stack([random_actions(seed)[:N] for seed in range(3)])
+    mask = np.ones((3, N), np.float32)
+    mask[2, N - 5 :] = 0  # a session cut short counts only its valid chunks
+    rewards, infos = [], []
+    for i in range(3):
+        _, (_, reward, _, info) = rollout(
+            PARAMS, jax.tree.map(lambda x, i=i: x[i], inputs), jnp.asarray(actions[i])
+        )
+        rewards.append(np.asarray(reward))
+        infos.append({k: np.asarray(v) for k, v in info.items()})
+    stats = session_stats(PARAMS, actions, np.stack(rewards) * mask, mask)
+    for i in range(3):
+        valid = mask[i] > 0
+        np.testing.assert_allclose(stats["rebuffer_s"][i], infos[i]["rebuffer_s"][valid].sum(),
+                                   rtol=1e-4, atol=1e-3)  # fmt: skip
+        np.testing.assert_allclose(
+            stats["bitrate_kbps"][i], infos[i]["bitrate_kbps"][valid].mean(), rtol=1e-6
+        )
+        a = actions[i][valid]
+        assert stats["switches"][i] == np.sum(a[1:] != a[:-1])
+        np.testing.assert_allclose(stats["qoe"][i], rewards[i][valid].sum(), rtol=1e-6)
+        np.testing.assert_allclose(
+            stats["bitrate_share"][i], np.bincount(a, minlength=6) / valid.sum(), rtol=1e-6
+        )
+    assert stats["rebuffer_s"].max() > 1.0  # the random actions do rebuffer: the check bites
+    table = session_table({"random": stats}, "title")
+    assert table.splitlines()[0] == "title" and "| random |" in table
+
+
+def test_a_test_trace_dir_replaces_the_test_set_and_may_hold_longer_traces(tmp_path):
+    folder = tmp_path / "public"
+    folder.mkdir()
+    long = np.stack([np.arange(700) * 0.5, 1.0 + np.arange(700) % 3], 1)  # 700 > 512 samples
+    np.savetxt(folder / "long_trace", long)
+    (folder / "short").write_text("0 2.5\n1 0.5\n2 3.0\n")
+    env = envs.make("abr", test_trace_dir=folder, num_chunks=8)
+    p = env.default_params
+    assert p.test_names == ("long_trace", "short")
+    assert p.train_names == PARAMS.train_names  # training keeps the Norway training traces
+    assert p.max_trace_len == 700 and p.train_traces.time_s.shape[1] == 700
+    test = env.test_inputs(jax.random.key(1), p, 6)
+    assert set(np.asarray(test.length).tolist()) <= {700, 3}
+    for i in range(6):
+        env.validate_inputs(jax.tree.map(lambda x, i=i: x[i], test), p)
+    actions, reward, _ = policy_rollout(p, test, heuristics.for_env("abr")["robust_mpc"])
+    assert np.all(np.isfinite(np.asarray(reward)))
+    with pytest.raises(ValueError, match="max_trace_len = 512 is shorter.*public.*700 samples"):
+        envs.make("abr", test_trace_dir=folder, max_trace_len=512)
+
+
+def test_train_py_test_trace_dir_sets_the_env_parameter(tmp_path):
+    import train as cli
+
+    cfg, _ = cli.parse(["--preset", "abr", "--test-trace-dir", str(tmp_path)])
+    assert cfg.env_kwargs == {"test_trace_dir": str(tmp_path)}
+    with pytest.raises(ValueError, match="--test-trace-dir is for --env abr"):
+        cli.parse(["--env", "load_balance", "--test-trace-dir", str(tmp_path)])
+    with pytest.raises(ValueError, match="no such folder"):
+        cli.parse(["--preset", "abr", "--test-trace-dir", str(tmp_path / "nowhere")])

@@ -117,7 +117,7 @@ def test_printed_train_args_give_train_py_the_same_config(algo, capsys):
     argv = ["--algo", algo, "--num-inputs", "8", "--hidden", "32", "16", "--unroll", "2"]
     reproduce_mujoco.main([*argv, "--print-train-args"])
     flags = shlex.split(capsys.readouterr().out)
-    cfg, _ = train_cli.parse([*flags, "--env", "walker2d_wind", "--baseline", "meta"])
+    cfg, _ = train_cli.parse([*flags, "--preset", "walker2d_wind", "--baseline", "meta"])
     expected = reproduce_mujoco.mujoco_config("meta", reproduce_mujoco.parse_args(argv))
     differ = set(cfg.differences(expected)) - set(reproduce_mujoco.PER_RUN_FIELDS)
     assert not differ, differ

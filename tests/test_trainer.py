@@ -60,7 +60,8 @@ TRAINING_CASES = [
 
 @pytest.mark.parametrize(("env", "baseline"), TRAINING_CASES)
 def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
-    result = train(tiny_config(env, baseline=baseline, num_iterations=2, eval_every=2))
+    """From each env's preset (idb_jax.presets), at small shapes."""
+    result = train(tiny_config(preset=env, baseline=baseline, num_iterations=2, eval_every=2))
     for name, values in result.metrics.items():
         assert np.all(np.isfinite(values)), name
     assert np.all(np.isfinite(result.evaluations["test_return"]))

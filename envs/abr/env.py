@@ -128,9 +128,11 @@ class ABRState:
 
 
 @functools.lru_cache(maxsize=8)
-def _trace_sets(trace_dir: str, max_len: int | None, num_states: int) -> dict[str, Any]:
-    """Load, split, pad and fit once per (folder, length, states): numpy arrays and names."""
-    sets, train = _load_trace_banks(trace_dir, max_len)
+def _trace_sets(
+    trace_dir: str, max_len: int | None, num_states: int, test_dir: str | None = None
+) -> dict[str, Any]:
+    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names."""
+    sets, train = _load_trace_banks(trace_dir, max_len, test_dir)
     return {**sets, "synthetic": fit_synthetic(train, num_states)}
 
 
@@ -147,6 +149,7 @@ class ABR(InputDrivenEnv):
     def make_params(
         self,
         trace_dir: str | Path | None = None,
+        test_trace_dir: str | Path | None = None,
         input_source: str = "train",
         num_chunks: int = NUM_CHUNKS,
         max_trace_len: int | None = None,
@@ -204,7 +207,8 @@ class ABR(InputDrivenEnv):
                 f"({buffer_cap_s}): a wait could then empty the buffer"
             )
         directory = NORWAY_TRACE_DIR if trace_dir is None else Path(trace_dir)
-        sets = _trace_sets(str(directory.resolve()), max_trace_len, int(synthetic_states))
+        test_dir = None if test_trace_dir is None else str(Path(test_trace_dir).resolve())
+        sets = _trace_sets(str(directory.resolve()), max_trace_len, int(synthetic_states), test_dir)
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),

@@ -4,7 +4,9 @@ A trace folder (``trace_dir``; default: the 80 bundled Norway HSDPA traces, ``en
 holds traces in Pensieve's text format, one ``time_seconds throughput_mbps`` line per sample,
 every non-hidden file one trace. In file-name order, every fifth trace (indices 4, 9, 14, ...)
 is the test set and the others the training set: 64 and 16 for the Norway traces (a folder of
-fewer than 5 traces serves all of them as both).
+fewer than 5 traces serves all of them as both). ``test_trace_dir`` replaces the test set with
+every trace of another folder, e.g. a public trace set the policy never trained on; traces of
+any length fit (the banks are padded to the longest trace of both folders).
 
 ``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
 uniformly, from a uniform offset; ``_sample_from_bank``), ``"test"`` (the same from the test
@@ -194,25 +196,36 @@ def load_chunk_bytes(path: str | Path = VIDEO_CHUNK_BYTES) -> np.ndarray:
 
 # --- trace sets --------------------------------------------------------------------------------
 def _load_trace_banks(
-    trace_dir: str, max_len: int | None
+    trace_dir: str, max_len: int | None, test_dir: str | None = None
 ) -> tuple[dict[str, Any], list[tuple[np.ndarray, np.ndarray]]]:
     """Load, split and pad a folder's traces: the numpy banks and names, and the training traces
-    as loaded (for fitting the synthetic model). ``max_len=None``: ``MAX_TRACE_LEN`` or the
-    longest trace, whichever is longer."""
+    as loaded (for fitting the synthetic model). ``test_dir``: every trace of that folder is the
+    test set instead of ``trace_dir``'s held-out fifth (whose traces then stay unused).
+    ``max_len=None``: ``MAX_TRACE_LEN`` or the longest trace of either folder, whichever is
+    longer, so that any folder's traces fit."""
     traces = load_trace_dir(trace_dir)
     names = list(traces)
-    longest = max(len(t) for t, _ in traces.values())
+    train, test = split_train_test(names)
+    train_set = [(names[i], traces[names[i]]) for i in train]
+    if test_dir is None:
+        test_set = [(names[i], traces[names[i]]) for i in test]
+    else:
+        test_set = list(load_trace_dir(test_dir).items())
+    longest, where = max(
+        (len(t), folder)
+        for folder, group in ((trace_dir, train_set), (test_dir or trace_dir, test_set))
+        for _, (t, _) in group
+    )
     if max_len is None:
         max_len = max(MAX_TRACE_LEN, longest)
     elif longest > max_len:
         raise ValueError(
-            f"max_trace_len = {max_len} is shorter than the longest trace in {trace_dir!r} "
-            f"({longest} samples)"
+            f"max_trace_len = {max_len} is shorter than the longest trace in {where!r} "
+            f"({longest} samples); leave max_trace_len unset to fit every trace"
         )
-    train, test = split_train_test(names)
 
-    def bank(indices):
-        padded = [_pad_trace(*traces[names[i]], 0.0, max_len) for i in indices]
+    def bank(group):
+        padded = [_pad_trace(*trace, 0.0, max_len) for _, trace in group]
         return {
             "time_s": np.stack([p[0] for p in padded]),
             "bandwidth_mbps": np.stack([p[1] for p in padded]),
@@ -222,12 +235,12 @@ def _load_trace_banks(
 
     sets = {
         "max_len": max_len,
-        "train": bank(train),
-        "test": bank(test),
-        "train_names": tuple(names[i] for i in train),
-        "test_names": tuple(names[i] for i in test),
+        "train": bank(train_set),
+        "test": bank(test_set),
+        "train_names": tuple(name for name, _ in train_set),
+        "test_names": tuple(name for name, _ in test_set),
     }
-    return sets, [traces[names[i]] for i in train]
+    return sets, [trace for _, trace in train_set]
 
 
 def _as_inputs(bank: dict[str, np.ndarray]) -> Inputs:

@@ -1,0 +1,93 @@
+"""Per-environment hyperparameters: ``TrainConfig.from_preset("abr")``, ``train.py --preset abr``.
+
+A preset is named after its environment and sets ``env`` and the fields that environment
+trains best with; every other field keeps ``TrainConfig``'s default, and fields given
+alongside override the preset's (``from_preset("abr", seed=3)``; on the command line, flags
+after or before ``--preset``). The config records the preset's name (``TrainConfig.preset``),
+so a run's ``config.json`` says where its values came from. The reproduction scripts build
+their configs from here, so each setting lives in one place.
+
+Where the values come from (docs/RESULTS.md has the measurements):
+
+- ``load_balance``, ``load_balance_2``, ``grid_world_1d``: ``TrainConfig``'s defaults, the
+  paper's appendix K for the discrete environments (A2C, Adam 1e-3, gamma 0.995, 64-32 ReLU),
+  with the entropy bonus starting at 0.01 (see ``TrainConfig.entropy_start``).
+- ``abr``: the recipe of issue 16's diagnosis in docs/RESULTS.md ("ABR").
+- the MuJoCo environments: appendix K for figure 4 (TRPO: gamma 0.99, GAE off, 128-64 ReLU
+  networks, value learning rate 1e-3, KL bound 0.01), and, for ``--algo ppo`` (figure 7), PPO as
+  in OpenAI baselines (clip 0.2, Adam 3e-4, 10 epochs of 32 minibatches); advantages
+  standardized per batch and no entropy bonus, as in both of those implementations.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from idb_jax.config import PRESETS_NAMES, TrainConfig
+
+
+class Preset(NamedTuple):
+    description: str  # one line, shown by ``train.py --help``
+    fields: dict[str, Any]  # TrainConfig fields, ``env`` among them
+
+
+_MUJOCO = {
+    "algo": "trpo",
+    "gamma": 0.99,
+    "gae_lambda": 1.0,
+    "hidden_sizes": (128, 64),
+    "value_learning_rate": 1e-3,
+    "trpo_max_kl": 0.01,
+    "learning_rate": 3e-4,
+    "ppo_clip": 0.2,
+    "ppo_epochs": 10,
+    "ppo_minibatches": 32,
+    "entropy_start": 0.0,
+    "entropy_end": 0.0,
+    "normalize_advantages": True,
+}
+
+PRESETS: dict[str, Preset] = {
+    "load_balance": Preset("10 servers, the paper's A2C (figure 5 left)", {"env": "load_balance"}),
+    "load_balance_2": Preset("2 servers, the paper's A2C (figure 2b)", {"env": "load_balance_2"}),
+    "grid_world_1d": Preset("the paper's A2C (figure 2a)", {"env": "grid_world_1d"}),
+    "abr": Preset(
+        "video streaming: A2C, entropy 0.01 -> 0.001 over 5,000 iterations",
+        {
+            "env": "abr",
+            "entropy_start": 0.01,
+            "entropy_end": 1e-3,
+            "entropy_decay_iterations": 5000,
+        },
+    ),
+    "walker2d_wind": Preset(
+        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "walker2d_wind", **_MUJOCO}
+    ),
+    "walker2d_wind_pomdp": Preset(
+        "TRPO as in figure 4 (appendix H's POMDP walker)", {"env": "walker2d_wind_pomdp", **_MUJOCO}
+    ),
+    "halfcheetah_tiles": Preset(
+        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "halfcheetah_tiles", **_MUJOCO}
+    ),
+    "arm7dof_tracking": Preset(
+        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "arm7dof_tracking", **_MUJOCO}
+    ),
+}
+assert tuple(PRESETS) == PRESETS_NAMES, "config.Preset must list the presets, in this order"
+
+
+def preset_fields(name: str) -> dict[str, Any]:
+    """The fields preset ``name`` sets (``env`` among them), or a ValueError naming the choices."""
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is unknown; choose one of: {', '.join(PRESETS)}")
+    return dict(PRESETS[name].fields)
+
+
+def from_preset(name: str, **overrides: Any) -> TrainConfig:
+    """``TrainConfig`` with preset ``name``'s fields, then ``overrides`` on top."""
+    return TrainConfig(**{**preset_fields(name), "preset": name, **overrides})
+
+
+def describe() -> str:
+    """One line per preset: its name and what it is (``train.py --help``)."""
+    return "; ".join(f"{name}: {p.description}" for name, p in PRESETS.items())
