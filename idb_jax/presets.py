@@ -52,12 +52,13 @@ PRESETS: dict[str, Preset] = {
     "load_balance_2": Preset("2 servers, the paper's A2C (figure 2b)", {"env": "load_balance_2"}),
     "grid_world_1d": Preset("the paper's A2C (figure 2a)", {"env": "grid_world_1d"}),
     "abr": Preset(
-        "video streaming: A2C, entropy 0.01 -> 0.001 over 5,000 iterations",
+        "video streaming: A2C, entropy 0.01 -> 0.001 over 1,500 iterations, greedy test",
         {
             "env": "abr",
             "entropy_start": 0.01,
             "entropy_end": 1e-3,
-            "entropy_decay_iterations": 5000,
+            "entropy_decay_iterations": 1500,
+            "eval_mode": "greedy",
         },
     ),
     "walker2d_wind": Preset(
