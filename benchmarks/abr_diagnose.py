@@ -28,10 +28,9 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 import envs.heuristics  # noqa: E402
-from envs.abr.sessions import session_stats, session_table  # noqa: E402
+from benchmarks.abr_sessions import test_sessions  # noqa: E402
+from envs.abr.sessions import session_table  # noqa: E402
 from idb_jax import TrainConfig, Trainer, train  # noqa: E402
-from idb_jax.rollout import rollout_batch  # noqa: E402
-from idb_jax.trainer import test_key  # noqa: E402
 
 
 def parse_assignments(items: list[str], parser: argparse.ArgumentParser) -> dict:
@@ -46,15 +45,6 @@ def parse_assignments(items: list[str], parser: argparse.ArgumentParser) -> dict
         except json.JSONDecodeError:
             out[field.replace("-", "_")] = value
     return out
-
-
-def test_sessions(trainer: Trainer, policy, test_inputs) -> dict[str, np.ndarray]:
-    """``session_stats`` of one rollout per test input, with ``evaluate_policy``'s keys."""
-    num = jax.tree.leaves(test_inputs)[0].shape[0]
-    keys = jax.random.split(jax.random.fold_in(test_key(trainer.cfg.test_seed), 1), num)
-    roll = jax.jit(lambda z: rollout_batch(trainer.env, trainer.env_params, policy, z, keys))
-    traj = roll(test_inputs)
-    return session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)
 
 
 def main(argv: list[str] | None = None) -> dict:

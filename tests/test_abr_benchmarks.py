@@ -1,0 +1,40 @@
+"""The ABR diagnosis and per-session scripts, end to end at tiny sizes (slow: two compiles)."""
+
+import pytest
+
+import train as cli
+from benchmarks import abr_diagnose, abr_sessions
+
+TINY = [
+    "--env-kwargs", '{"num_chunks": 12}', "--num-iterations", "2", "--eval-every", "2",
+    "--num-inputs", "2", "--rollouts-per-input", "2", "--num-test-inputs", "4",
+    "--hidden-sizes", "8", "--progress", "none",
+]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_abr_sessions_restores_every_seed_and_pairs_it_with_the_heuristics(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli.main(["--preset", "abr", "--num-seeds", "2", "--run-dir", str(run), *TINY]) == 0
+    traces = tmp_path / "traces"
+    traces.mkdir()
+    (traces / "t").write_text("0 1.0\n1 3.0\n2 0.5\n")
+    record = abr_sessions.main([str(run), "--test-trace-dir", str(traces)])
+    assert set(record["rows"]) == {
+        "a2c + state (greedy)", "a2c + state (sample)", "buffer_based", "rate_based",
+        "robust_mpc",
+    }  # fmt: skip
+    assert record["rows"]["a2c + state (greedy)"]["members"] == 2  # both seeds
+    assert len(record["per_session_qoe"]["robust_mpc"][0]) == 4
+    assert "| robust_mpc |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_abr_diagnose_tests_each_sweep_member_greedy_and_sampled(tmp_path):
+    out = tmp_path / "d.json"
+    record = abr_diagnose.main(
+        ["--iterations", "2", "--test-inputs", "3", "--sweep", "learning_rate=1e-3,1e-4",
+         "--set", 'env_kwargs={"num_chunks": 12}', "hidden_sizes=[8]", "--out", str(out)]
+    )  # fmt: skip
+    learned = [name for name in record["rows"] if name.startswith("state ")]
+    assert len(learned) == 4 and out.is_file()  # 2 settings x greedy/sample
