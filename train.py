@@ -28,7 +28,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
-from idb_jax import TrainConfig
+from idb_jax import TrainConfig, from_preset
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,8 @@ class RunOptions:
     save_config: Path | None = None
     """Write the config (after the flags) to this JSON file and exit without training."""
     resume: Path | None = None
-    """Continue the run in this folder from its last checkpoint, with its config.json; the
-    only flag that may change is --num-iterations (to extend the run; never below the
-    iterations it has done)."""
+    """Continue the run in this folder from its last checkpoint (only --num-iterations may
+    change, to extend it)."""
     run_dir: Path | None = None
     """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
     runs_root: Path = Path("runs")
@@ -54,18 +53,14 @@ class RunOptions:
     progress: Literal["auto", "bar", "lines", "none"] = "auto"
     """auto: a progress bar on a terminal, one line per evaluation otherwise."""
     sweep: tuple[str, ...] = ()
-    """FIELD=V1,V2,... (repeatable): train every combination of these values x --num-seeds
-    seeds in one program, e.g. --sweep entropy_start=1,0.1 learning_rate=1e-3,3e-4. Fields:
-    learning rates, entropy_start/end, ppo_clip, trpo_max_kl, trpo_cg_damping."""
+    """FIELD=V1,V2,... (repeatable): every combination x --num-seeds in one program, e.g.
+    --sweep entropy_start=1,0.1 (learning rates, entropy, ppo_clip, trpo_max_kl/cg_damping)."""
     test_trace_dir: Path | None = None
-    """abr: test on every trace of this folder (Pensieve's format: one 'seconds Mbps' line
-    per sample) instead of the held-out Norway traces; the heuristics on the same sessions.
-    Sets env_kwargs' test_trace_dir, so config.json records it."""
+    """abr: test on every trace of this folder (lines of 'seconds Mbps') instead of the
+    held-out Norway traces; recorded in env_kwargs."""
     compare: tuple[str, ...] = ()
-    """Also train these baselines after --baseline, one after another, with the same config,
-    seeds, training inputs and test inputs, each in a run folder of its own (under --run-dir
-    when given, one subfolder per baseline), and end with one table of all of them next to
-    the heuristics, e.g. --baseline meta --compare state."""
+    """Also train these baselines with the same config, seeds and inputs, each in its own run
+    folder, and end with one table of all, e.g. --baseline meta --compare state."""
 
 
 @dataclass(frozen=True)
@@ -206,7 +201,7 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     elif known.config is not None:
         base = TrainConfig.load(known.config)
     elif known.preset is not None:
-        base = TrainConfig.from_preset(known.preset)  # a ValueError names the presets
+        base = from_preset(known.preset)  # a ValueError names the presets
     cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=description())
     cfg, run = cmd.cfg, cmd.run
     if run.resume is not None:

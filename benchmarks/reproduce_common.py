@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from idb_jax import TrainConfig, Trainer, TrainResult, train
+from idb_jax import TrainConfig, Trainer, TrainResult, from_preset, train
 
 
 def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> TrainConfig:
@@ -20,7 +20,7 @@ def baseline_config(env: str, env_kwargs: dict, baseline: str, args: Any) -> Tra
         for name in ("entropy_start", "entropy_decay_iterations", "eval_mode")
         if getattr(args, name, None) is not None
     }
-    return TrainConfig.from_preset(
+    return from_preset(
         env,
         env_kwargs=env_kwargs,
         baseline=baseline,

@@ -50,7 +50,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
+from idb_jax import TrainConfig, Trainer, from_preset, train  # noqa: E402
 from idb_jax.plots import learning_curves  # noqa: E402
 
 ENVS = ("walker2d_wind", "halfcheetah_tiles", "arm7dof_tracking", "walker2d_wind_pomdp")
@@ -95,7 +95,7 @@ def train_flags(cfg: TrainConfig) -> list[str]:
     """The fields of ``cfg`` that differ from its preset's (``TrainConfig()``'s without one),
     but for ``PER_RUN_FIELDS``, as train.py flags (``--field-name value``; a sequence as
     several values; a bool as ``--field`` or ``--no-field``)."""
-    base = TrainConfig.from_preset(cfg.preset) if cfg.preset else TrainConfig()
+    base = from_preset(cfg.preset) if cfg.preset else TrainConfig()
     flags: list[str] = []
     for name, (_, value) in base.differences(cfg).items():
         if name in PER_RUN_FIELDS:
@@ -128,7 +128,7 @@ def mujoco_config(baseline: str, args) -> TrainConfig:
         for option, field in PRESET_OVERRIDES.items()
         if (value := getattr(args, option)) is not None
     }
-    return TrainConfig.from_preset(
+    return from_preset(
         args.env,
         env_kwargs=env_kwargs,
         algo=args.algo,

@@ -4,10 +4,12 @@
 >>> cfg = TrainConfig(env="load_balance", algo="a2c", baseline="meta", seed=0)
 >>> result = train(cfg)
 >>> scores = evaluate(cfg, result.params, num_inputs=100)
+>>> cfg = from_preset("abr", baseline="meta", num_seeds=3)  # an environment's tuned settings
 """
 
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import evaluate
+from idb_jax.presets import from_preset
 from idb_jax.trainer import Trainer, TrainResult, train
 
-__all__ = ["TrainConfig", "TrainResult", "Trainer", "evaluate", "train"]
+__all__ = ["TrainConfig", "TrainResult", "Trainer", "evaluate", "from_preset", "train"]

@@ -3,11 +3,11 @@
 Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
 gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
 linearly to 0.001 over 10,000 iterations; the meta baseline adapts with 5 SGD steps and learns
-at 1e-3. Where a default departs from the paper, its field's comment says why: the entropy
-bonus starts at 0.01, not 1; the value networks read the step index and fit with Huber's
-loss; the meta network's per-step bias is adapted exactly; the inner learning rate is 1e-2.
-The dataclass is also the command line of ``train.py`` (tyro): each field's comment is its
-``--help``.
+at 1e-3. Where a default departs from the paper, docs/CONFIG.md says why: the entropy bonus starts
+at 0.01, not 1; the value networks read the step index and fit with Huber's loss; the meta
+network's per-step bias is adapted exactly; the inner learning rate is 1e-2. The dataclass is
+also the command line of ``train.py`` (tyro): each field's docstring, a line or two, is its
+``--help``; per-environment settings are presets (``idb_jax.presets``).
 
 This module imports nothing else of ``idb_jax``: the choices of ``algo`` and ``baseline`` are
 ``Literal`` types here, equal to the keys of ``idb_jax.algos.REGISTRY`` and
@@ -76,16 +76,15 @@ _JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
 class TrainConfig:
     # --- what to train ---
     preset: Preset | None = None
-    """Start from this environment's hyperparameters (idb_jax.presets; sets --env too); other
+    """Start from this environment's hyperparameters (sets --env too; idb_jax.presets); other
     flags override them. Recorded in config.json."""
     env: str = "load_balance"
     """Environment name (see envs.registered())."""
     algo: Algo = "a2c"
     """Policy-gradient algorithm: a2c, ppo or trpo."""
     baseline: Baseline = "state"
-    """Baseline: state (V(s)), group (leave-one-out mean over rollouts of the same input),
-    multi (N value networks for N fixed inputs), meta (MAML meta value network), lstm
-    (V(s, z_{t:}) with an LSTM over the future inputs)."""
+    """state V(s); group (leave-one-out mean of the other rollouts of an input); multi (N
+    value networks, N fixed inputs); meta (MAML meta value network); lstm V(s, z_{t:})."""
     env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
@@ -110,11 +109,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     """Policy learning rate (Adam)."""
     entropy_start: float = 0.01
-    """Entropy bonus weight at iteration 0. The paper's 1 (appendix K) goes with its own reward
-    scale, which it does not state; at ours (returns scaled to O(1)) a weight of 1 swamps the
-    policy gradient for most of a 10,000-iteration run, and on load_balance at the paper's
-    scale 0.01 gave the state baseline its best test reward of 1, 0.1 and 0.01
-    (docs/RESULTS.md)."""
+    """Entropy bonus weight at iteration 0 (the paper: 1; why 0.01: docs/CONFIG.md)."""
     entropy_end: float = 1e-3
     """Entropy bonus weight after entropy_decay_iterations (linear decay)."""
     entropy_decay_iterations: int = 10_000
@@ -153,15 +148,11 @@ class TrainConfig:
     value_learning_rate: float = 1e-3
     """Learning rate of the state, multi and lstm value networks (Adam)."""
     value_time_frequencies: int = 8
-    """state, multi, meta, lstm: every value network also reads t / T and sin, cos of it at
-    this many frequencies from 1 to T / 2 (0: the observation alone). A return-to-go curve
-    jumps where a large input arrives; a step input lets a network place the jumps."""
+    """state, multi, meta, lstm: the value networks also read t / T and sin, cos of it at this
+    many frequencies (0: the observation alone)."""
     value_huber_delta: float | None = 1.0
     """state, multi, meta, lstm: fit value networks with Huber's loss of this width, in scaled
-    return units (None: squared error). Pareto job sizes give rare returns hundreds of times
-    the typical one; under squared error one such batch drags a network's predictions for
-    every similar state (a state baseline fitted that way explains less of the return than
-    its mean does)."""
+    return units (None: squared error)."""
     value_epochs: int = 1
     """state, multi, lstm: Adam steps on each batch."""
     num_value_networks: int = 10
@@ -169,25 +160,20 @@ class TrainConfig:
     inner_steps: int = 5
     """meta: plain SGD steps of the MAML inner loop."""
     inner_learning_rate: float = 1e-2
-    """meta: inner-loop SGD learning rate on the mean squared error. The paper's 1e-4 goes
-    with a loss summed over all steps of its own feature scale; on our normalized observations
-    summed-loss SGD at 1e-4 diverges in the first inner step and mean-loss SGD at 1e-4 does not
-    adapt at all, while 1e-2 adapts stably (0.1 diverges)."""
+    """meta: inner-loop SGD learning rate on the mean loss (the paper: 1e-4 on a summed loss;
+    docs/CONFIG.md)."""
     meta_learning_rate: float = 1e-3
     """meta: learning rate of the meta value network (Adam)."""
     inner_max_grad_norm: float | None = 10.0
-    """meta: clip each inner SGD step's gradient to this global norm (None: no clipping).
-    Pareto job sizes give rare returns hundreds of times the typical one; unclipped, one such
-    batch makes the inner loop diverge."""
+    """meta: clip each inner SGD step's gradient to this global norm (None: no clipping)."""
     first_order: bool = False
     """meta: first-order MAML (no second derivatives) instead of full MAML."""
     inner_sample_steps: int | None = 128
     """meta: fit the inner SGD steps on this many randomly chosen valid steps per rollout
     (None: all of them); the outer loss and the baseline values always use every step."""
     meta_step_head: bool = True
-    """meta: the meta value network has a per-step bias, which the inner loop fits exactly
-    after its SGD steps (a ridge solve toward a meta-learned profile; see baselines/meta.py).
-    Off: Algorithm 1 with SGD steps alone, which cannot move a per-step profile."""
+    """meta: a per-step output bias that the inner loop fits exactly after its SGD steps (off:
+    Algorithm 1's SGD steps alone)."""
     meta_head_strength: float = 0.1
     """meta: the per-step bias's initial ridge strength, in rollouts' worth of evidence for the
     meta-learned profile (meta-learned from there)."""
@@ -205,18 +191,14 @@ class TrainConfig:
     eval_every: int = 100
     """Evaluate on the test inputs every this many iterations."""
     eval_mode: Literal["sample", "greedy"] = "sample"
-    """Test with actions sampled from the policy (as Pensieve and Park test) or with its most
-    likely action. Greedy can mislead badly early on: on load_balance a near-uniform policy's
-    argmax sends similar jobs to the same slow server, scoring far below random."""
+    """Test with actions sampled from the policy or with its most likely action (greedy)."""
 
     # --- speed ---
     unroll: int = 1
     """lax.scan unroll of the rollout loop (larger can be faster on CPU)."""
     early_exit: bool | None = None
-    """Stop stepping a batch of rollouts once all its episodes have ended, checked every 20
-    steps (a ``lax.while_loop`` over chunks of a ``lax.scan``; the valid steps are the same).
-    None: on for envs whose episodes can end early (``env.may_end_early``: the walker), off
-    for the rest."""
+    """Stop stepping a batch once all its episodes have ended (None: on where episodes can end
+    early, the walker)."""
 
     def __post_init__(self) -> None:
         for name, value in conform_fields(self).items():
@@ -226,14 +208,6 @@ class TrainConfig:
     @property
     def rollouts_per_iteration(self) -> int:
         return self.num_inputs * self.rollouts_per_input
-
-    @classmethod
-    def from_preset(cls, name: str, **overrides: Any) -> TrainConfig:
-        """The preset ``name``'s fields (``idb_jax.presets``), then ``overrides`` on top:
-        ``TrainConfig.from_preset("abr", num_seeds=3)``."""
-        from idb_jax.presets import from_preset
-
-        return from_preset(name, **overrides)
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

@@ -1,4 +1,4 @@
-"""Per-environment hyperparameters: ``TrainConfig.from_preset("abr")``, ``train.py --preset abr``.
+"""Per-environment hyperparameters: ``from_preset("abr")``, ``train.py --preset abr``.
 
 A preset is named after its environment and sets ``env`` and the fields that environment
 trains best with; every other field keeps ``TrainConfig``'s default, and fields given
