@@ -27,7 +27,6 @@ from flax import struct
 
 import envs
 from idb_jax.algos import PolicyBatch, make_algorithm
-from idb_jax.algos.a2c import normalize
 from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
 from idb_jax.baselines.base import (
     explained_variance,
@@ -37,6 +36,7 @@ from idb_jax.baselines.base import (
 from idb_jax.config import TrainConfig
 from idb_jax.networks import make_policy
 from idb_jax.normalization import Identity, RunningStats
+from idb_jax.ops import masked_mean, normalize
 from idb_jax.returns import discounted_returns, gae
 from idb_jax.rollout import Trajectory, episode_returns, rollout_batch, rollout_inputs
 from idb_jax.sharding import Plan
@@ -230,7 +230,7 @@ class Trainer:
         metrics = {
             "train_return": jnp.mean(episode_returns(traj)),
             "env_steps": jnp.sum(traj.mask),
-            "advantage_rms": jnp.sqrt(jnp.sum(advantage**2) / jnp.maximum(jnp.sum(traj.mask), 1.0)),
+            "advantage_rms": jnp.sqrt(masked_mean(advantage**2, traj.mask)),
             "explained_variance": explained_variance(returns, values, traj.mask),
             "input_explained_variance": input_explained_variance(returns, values, traj.mask),
             "within_input_explained_variance": within_input_explained_variance(

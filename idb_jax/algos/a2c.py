@@ -10,11 +10,10 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import optax
 
 from idb_jax.algos.base import Algorithm, PolicyBatch
-from idb_jax.baselines.base import masked_mean
+from idb_jax.ops import apply_gradients, masked_mean
 
 
 def make_optimizer(
@@ -48,16 +47,11 @@ class A2C(Algorithm):
         pg = -masked_mean(log_prob * jax.lax.stop_gradient(batch.advantage), batch.mask)
         return pg - beta * entropy, {"policy_loss": pg, "entropy": entropy}
 
-    def update(self, policy_params, opt_state, batch: PolicyBatch, iteration):
+    def update(self, policy_params, algo_state, batch: PolicyBatch, iteration):
         beta = self.entropy_weight(iteration)
         grads, metrics = jax.grad(self.loss, has_aux=True)(policy_params, batch, beta)
-        updates, opt_state = self.optimizer.update(grads, opt_state, policy_params)
+        policy_params, algo_state = apply_gradients(
+            self.optimizer, policy_params, algo_state, grads
+        )
         metrics = {**metrics, "entropy_weight": beta, "grad_norm": optax.tree.norm(grads)}
-        return optax.apply_updates(policy_params, updates), opt_state, metrics
-
-
-def normalize(advantage: jax.Array, mask: jax.Array) -> jax.Array:
-    """Advantages scaled to zero mean and unit standard deviation over the valid steps."""
-    mean = masked_mean(advantage, mask)
-    std = jnp.sqrt(masked_mean((advantage - mean) ** 2, mask))
-    return (advantage - mean) / (std + 1e-8) * mask
+        return policy_params, algo_state, metrics

@@ -17,7 +17,7 @@ import optax
 
 from idb_jax.algos.a2c import A2C
 from idb_jax.algos.base import PolicyBatch
-from idb_jax.baselines.base import masked_mean
+from idb_jax.ops import apply_gradients, masked_mean
 
 
 def minibatches(key: jax.Array, batch: PolicyBatch, num: int) -> PolicyBatch:
@@ -72,14 +72,13 @@ class PPO(A2C):
         }
         return pg - beta * entropy, metrics
 
-    def update(self, policy_params, opt_state, batch: PolicyBatch, iteration):
+    def update(self, policy_params, algo_state, batch: PolicyBatch, iteration):
         beta = self.entropy_weight(iteration)
 
         def minibatch_step(carry, minibatch):
             params, opt_state = carry
             grads, metrics = jax.grad(self.loss, has_aux=True)(params, minibatch, beta)
-            updates, new_opt_state = self.optimizer.update(grads, opt_state, params)
-            new = (optax.apply_updates(params, updates), new_opt_state)
+            new = apply_gradients(self.optimizer, params, opt_state, grads)
             # An all-masked minibatch has a zero gradient, on which Adam's momentum would still
             # move the parameters.
             has_steps = jnp.sum(minibatch.mask) > 0
@@ -92,8 +91,8 @@ class PPO(A2C):
             )
 
         key = jax.random.fold_in(jax.random.key(self.seed), iteration)
-        (policy_params, opt_state), metrics = jax.lax.scan(
-            epoch, (policy_params, opt_state), jax.random.split(key, self.epochs)
+        (policy_params, algo_state), metrics = jax.lax.scan(
+            epoch, (policy_params, algo_state), jax.random.split(key, self.epochs)
         )
         metrics = {**jax.tree.map(jnp.mean, metrics), "entropy_weight": beta}
-        return policy_params, opt_state, metrics
+        return policy_params, algo_state, metrics

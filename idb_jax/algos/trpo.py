@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from idb_jax.algos.base import Algorithm, PolicyBatch
-from idb_jax.baselines.base import masked_mean
+from idb_jax.ops import masked_mean
 
 
 def conjugate_gradient(

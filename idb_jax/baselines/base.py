@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from idb_jax.ops import masked_mean
+
 
 class BaselineBatch(NamedTuple):
     obs: jax.Array  # [n, k, T, obs_size], normalized observations
@@ -66,10 +68,6 @@ class Baseline(abc.ABC):
         values = self.values(state, batch)
         state, metrics = self.update(state, batch)
         return values, state, metrics
-
-
-def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def regression_error(

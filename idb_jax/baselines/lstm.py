@@ -20,16 +20,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from idb_jax.baselines.base import (
-    Baseline,
-    BaselineBatch,
-    EnvSpec,
-    masked_mean,
-    regression_error,
-)
+from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, regression_error
 from idb_jax.baselines.features import future_summaries, time_features
 from idb_jax.baselines.state import ValueState, fit_steps
 from idb_jax.networks import MLP
+from idb_jax.ops import masked_mean
 
 
 class FutureInputValue(nn.Module):

@@ -43,15 +43,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from idb_jax.baselines.base import (
-    Baseline,
-    BaselineBatch,
-    EnvSpec,
-    masked_mean,
-    regression_error,
-)
+from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, regression_error
 from idb_jax.baselines.state import TimedInputs, ValueState
 from idb_jax.networks import ValueNetwork
+from idb_jax.ops import apply_gradients, masked_mean
 
 
 class MetaBaseline(TimedInputs, Baseline):
@@ -99,7 +94,7 @@ class MetaBaseline(TimedInputs, Baseline):
     def inner_loss(self, net_params, inputs, targets, mask):
         """``L_T[V]`` of Algorithm 1, as a mean over the group's (sampled) valid steps."""
         error = regression_error(self.net.apply(net_params, inputs), targets, self.huber_delta)
-        return jnp.sum(error * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+        return masked_mean(error, mask)
 
     def adapt(self, net_params, inputs, targets, mask):
         """``inner_steps`` SGD steps on one group of rollouts (Algorithm 1, lines 5 and 7)."""
@@ -174,11 +169,11 @@ class MetaBaseline(TimedInputs, Baseline):
         (loss, values), grads = jax.value_and_grad(self._meta_loss, has_aux=True)(
             state.params, batch
         )
-        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+        params, opt_state = apply_gradients(self.optimizer, state.params, state.opt_state, grads)
         pre = masked_mean(
             (self.unadapted(state.params, batch.obs) - batch.returns) ** 2, batch.mask
         )
-        new = ValueState(optax.apply_updates(state.params, updates), opt_state)
+        new = ValueState(params, opt_state)
         metrics = {"value_loss": loss, "meta_value_loss_unadapted": pre}
         return jax.lax.stop_gradient(values), new, metrics
 

@@ -14,15 +14,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from idb_jax.baselines.base import (
-    Baseline,
-    BaselineBatch,
-    EnvSpec,
-    masked_mean,
-    regression_error,
-)
+from idb_jax.baselines.base import Baseline, BaselineBatch, EnvSpec, regression_error
 from idb_jax.baselines.features import time_features, with_features
 from idb_jax.networks import ValueNetwork
+from idb_jax.ops import apply_gradients, masked_mean
 
 
 @struct.dataclass
@@ -56,8 +51,7 @@ def fit_steps(loss_fn, optimizer, params, opt_state, epochs: int):
     def step(carry, _):
         p, o = carry
         loss, grads = jax.value_and_grad(loss_fn)(p)
-        updates, o = optimizer.update(grads, o, p)
-        return (optax.apply_updates(p, updates), o), loss
+        return apply_gradients(optimizer, p, o, grads), loss
 
     (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), None, length=epochs)
     return params, opt_state, losses[0]
