@@ -4,6 +4,8 @@ Every field of ``idb_jax.TrainConfig`` is a flag (``--help`` lists them with def
 the run options below. Each run writes a run folder (config, metrics as JSONL and CSV,
 evaluations, checkpoints, plots; see ``idb_jax.runs``) and prints where it is; at the end it
 prints the test reward of the learned policy next to the heuristics' on the same unseen inputs.
+The learning curve (``RUN/plots/learning_curve.png``) is drawn after each run;
+``python -m idb_jax.plot RUN`` draws it and the other figures again at any time.
 
     python train.py --env load_balance_2 --baseline group --num-seeds 3
     python train.py --save-config my.json --baseline meta      # write a config, run nothing
@@ -242,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     import envs
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
+    from idb_jax.loop import TrainingDiverged
+    from idb_jax.plot import plot_run
     from idb_jax.progress import Progress
     from idb_jax.runs import (
         check_resume,
@@ -251,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
-    from idb_jax.trainer import TrainingDiverged, check_sweep
+    from idb_jax.sweep import check_sweep
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -319,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
             return 130
         progress.close()
+        plot_run(run_dir)
     if sweep:
         print(sweep_report(cfg, results[cfg.baseline]))
     else:

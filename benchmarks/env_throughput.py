@@ -51,7 +51,8 @@ ReferenceRunner = Callable[[Any, Any, Any, str, int], tuple[float, int]]
 class EnvBench:
     """What the benchmark needs of an env: its JAX policies and a reference runner."""
 
-    jax_policies: Callable[[str], dict[str, heuristics.Policy]]  # env name -> {name: policy}
+    # env name -> {name: policy}
+    jax_policies: Callable[[str], dict[str, heuristics.HeuristicPolicy]]
     reference: ReferenceRunner
     default_policy: str
     random_policies: tuple[str, ...] = ("uniform_random",)  # no return cross-check for these
@@ -77,7 +78,7 @@ def abr_uniform_random(key, obs, state, params) -> jax.Array:
     return jax.random.randint(key, (), 0, params.num_bitrates, dtype=jnp.int32)
 
 
-def abr_policies(name: str) -> dict[str, heuristics.Policy]:
+def abr_policies(name: str) -> dict[str, heuristics.HeuristicPolicy]:
     return {**heuristics.for_env(name), "uniform_random": abr_uniform_random}
 
 
@@ -133,7 +134,7 @@ def sample_batch(env, params, key: jax.Array, batch: int):
     return jax.block_until_ready(jax.vmap(env.sample_inputs, in_axes=(0, None))(keys, params))
 
 
-def make_rollout(env, params, policy: heuristics.Policy) -> Callable:
+def make_rollout(env, params, policy: heuristics.HeuristicPolicy) -> Callable:
     """``jit(vmap(episode))``: ``(keys[B], inputs[B]) -> returns[B]``."""
     length = env.episode_length(params)
 

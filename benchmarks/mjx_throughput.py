@@ -235,7 +235,7 @@ def run_ours(baseline: str, args) -> dict:
         "steady": _steady(valid["interval_steps_per_s"]),
     }
     if args.measure_eval and len(calls) >= 2:
-        evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+        evaluate = jax.jit(jax.vmap(trainer.test_returns, in_axes=(0, None)))
         test_inputs = trainer.test_inputs()
         jax.block_until_ready(evaluate(result.state, test_inputs))
         t = time.perf_counter()

@@ -1,9 +1,11 @@
 """Hand-written policies, in pure JAX, usable wherever a learned policy is.
 
-A policy here is a function ``policy(key, obs, state, params) -> action``: the same signature
-the rollout calls for a learned policy, so heuristics vmap, jit and replay inputs exactly like
-agents do. They may read the environment state (join-shortest-queue needs the number of jobs
-per server, which the observation does not carry).
+A heuristic here is a ``HeuristicPolicy``, a function ``policy(key, obs, state, params) ->
+action``: the learned policy's arguments plus the environment's parameters, and the action
+alone, so heuristics vmap, jit and replay inputs exactly like agents do (a trainer wraps one
+into the rollout's ``(key, obs, state) -> (action, log_prob)``). They may read the environment
+state (join-shortest-queue needs the number of jobs per server, which the observation does not
+carry).
 
 ``for_env(name)`` returns ``{heuristic_name: policy}`` for a registered environment.
 """
@@ -16,7 +18,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-Policy = Callable[[jax.Array, jax.Array, Any, Any], jax.Array]
+HeuristicPolicy = Callable[[jax.Array, jax.Array, Any, Any], jax.Array]
 
 
 def _argmin_prefer_fast(cost: jax.Array, rates: jax.Array) -> jax.Array:
@@ -61,7 +63,7 @@ def uniform_random(key, obs, state, params) -> jax.Array:
     return jax.random.randint(key, (), 0, params.num_servers, dtype=jnp.int32)
 
 
-LOAD_BALANCE: dict[str, Policy] = {
+LOAD_BALANCE: dict[str, HeuristicPolicy] = {
     "earliest_finish": earliest_finish,
     "least_work_left": least_work_left,
     "join_shortest_queue": join_shortest_queue,
@@ -81,10 +83,10 @@ def coin_flip(key, obs, state, params) -> jax.Array:
     return jax.random.bernoulli(key).astype(jnp.int32)
 
 
-GRID_WORLD: dict[str, Policy] = {"always_forward": always_forward, "coin_flip": coin_flip}
+GRID_WORLD: dict[str, HeuristicPolicy] = {"always_forward": always_forward, "coin_flip": coin_flip}
 
 
-def for_env(name: str) -> dict[str, Policy]:
+def for_env(name: str) -> dict[str, HeuristicPolicy]:
     """The heuristics defined for a registered environment (empty if none)."""
     if name.startswith("load_balance"):
         return dict(LOAD_BALANCE)

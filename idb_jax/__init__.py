@@ -8,6 +8,7 @@
 
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import evaluate
-from idb_jax.trainer import Trainer, TrainResult, train
+from idb_jax.loop import TrainResult, train
+from idb_jax.trainer import Trainer
 
 __all__ = ["TrainConfig", "TrainResult", "Trainer", "evaluate", "train"]

@@ -165,7 +165,8 @@ class TrainConfig:
     value_epochs: int = 1
     """state, multi, lstm: Adam steps on each batch."""
     num_value_networks: int = 10
-    """multi: N, the number of fixed input sequences and value networks."""
+    """multi: N, the size of the input pool (the input sequences fixed before training) and so
+    the number of value networks."""
     inner_steps: int = 5
     """meta: plain SGD steps of the MAML inner loop."""
     inner_learning_rate: float = 1e-2

@@ -1,8 +1,14 @@
 """Test reward on unseen input sequences, for a learned policy and every heuristic.
 
 The test inputs come from ``cfg.test_seed`` through a stream that training never draws from
-(``trainer.test_key``), or from the environment's held-out set where it has one; each test
-input is rolled out once, with the same keys for every policy, so the scores are paired.
+(``test_key``, ``idb_jax.keys``), or from the environment's held-out set where it has one;
+each test input is rolled out once, with the same keys for every policy, so the scores are
+paired.
+
+- ``policy_test_returns(trainer, policy, test_inputs)``: one rollout policy's return on each
+  test input (inside the training chunk too, through ``Trainer.test_returns``);
+- ``heuristic_test_returns(trainer, test_inputs)``: every heuristic's, ``{name: returns}``;
+- ``evaluate(cfg, params)``: a trained policy's and the heuristics' scores, a ``Scores`` table.
 """
 
 from __future__ import annotations
@@ -12,8 +18,35 @@ from typing import Any
 import jax
 import numpy as np
 
+from envs import heuristics as env_heuristics
 from idb_jax.config import TrainConfig
-from idb_jax.trainer import Trainer, evaluate_heuristics, test_key
+from idb_jax.keys import test_key
+from idb_jax.rollout import RolloutPolicy, episode_returns, rollout_batch
+from idb_jax.trainer import Trainer
+
+
+def policy_test_returns(trainer: Trainer, policy: RolloutPolicy, test_inputs: Any) -> jax.Array:
+    """Undiscounted return of one rollout of ``policy`` per test input, ``[num_test_inputs]``;
+    the rollouts' keys come from the test stream, the same for every policy."""
+    num = jax.tree.leaves(test_inputs)[0].shape[0]
+    keys = jax.random.split(jax.random.fold_in(test_key(trainer.cfg.test_seed), 1), num)
+    traj = rollout_batch(
+        trainer.env, trainer.env_params, policy, test_inputs, keys, None, trainer.cfg.unroll,
+        trainer.early_exit,
+    )  # fmt: skip
+    return episode_returns(traj)
+
+
+def heuristic_test_returns(trainer: Trainer, test_inputs: Any) -> dict[str, np.ndarray]:
+    """``{heuristic: its test returns}`` for every heuristic of the trainer's environment."""
+    out = {}
+    for name, h in env_heuristics.for_env(trainer.cfg.env).items():
+        policy = lambda z, h=h: policy_test_returns(trainer, trainer.heuristic_policy(h), z)
+        out[name] = np.asarray(jax.jit(policy)(test_inputs))
+    return out
+
+
+evaluate_heuristics = heuristic_test_returns  # its name before
 
 
 def gap(mean: float, reference: float | None) -> str:
@@ -64,14 +97,24 @@ def evaluate(
     trainer = Trainer(cfg)
     test_inputs = trainer.test_inputs()
     policy_params, obs_stats = params
-    run = jax.jit(lambda p, s, z: trainer.evaluate_policy(trainer.policy(p, s, cfg.eval_mode), z))
+    run = jax.jit(
+        lambda p, s, z: policy_test_returns(trainer, trainer.policy(p, s, cfg.eval_mode), z)
+    )
     scores = {"policy": np.asarray(run(policy_params, obs_stats, test_inputs))}
     if heuristics:
-        scores.update(evaluate_heuristics(trainer, test_inputs))
+        scores.update(heuristic_test_returns(trainer, test_inputs))
     return Scores(
         (name, {"mean": float(r.mean()), "std": float(r.std()), "returns": r.tolist()})
         for name, r in scores.items()
     )
 
 
-__all__ = ["Scores", "evaluate", "gap", "test_key"]
+__all__ = [
+    "Scores",
+    "evaluate",
+    "evaluate_heuristics",
+    "gap",
+    "heuristic_test_returns",
+    "policy_test_returns",
+    "test_key",
+]

@@ -119,8 +119,9 @@ class DiagonalGaussian(NamedTuple):
         )
 
 
-def make_policy(env: Any, env_params: Any, hidden_sizes: Sequence[int]):
-    """The policy network and its distribution for an environment's action space."""
+def make_policy_network(env: Any, env_params: Any, hidden_sizes: Sequence[int]):
+    """The policy network and its distribution for an environment's action space (the
+    trainer turns them into a rollout policy, ``Trainer.policy``)."""
     if env.discrete:
         return CategoricalPolicy(tuple(hidden_sizes), env.num_actions(env_params)), Categorical()
     return GaussianPolicy(tuple(hidden_sizes), env.action_size(env_params)), DiagonalGaussian()

@@ -25,8 +25,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-# policy(key, obs, env_state) -> (action, log_prob of the action under the behaviour policy)
-Policy = Callable[[jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
+# What a rollout steps with: policy(key, obs, env_state) -> (action, log_prob of the action
+# under the behaviour policy). ``Trainer.policy`` gives the learned policy as one, and
+# ``Trainer.heuristic_policy`` a heuristic of ``envs.heuristics`` (a ``HeuristicPolicy``).
+RolloutPolicy = Callable[[jax.Array, jax.Array, Any], tuple[jax.Array, jax.Array]]
 
 EXIT_CHECK_EVERY = 20
 """Default steps between two checks of whether every episode of an early-exit batch ended."""
@@ -101,7 +103,7 @@ def _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, chec
 def rollout(
     env: Any,
     env_params: Any,
-    policy: Policy,
+    policy: RolloutPolicy,
     inputs: Any,
     key: jax.Array,
     num_steps: int | None = None,
@@ -131,7 +133,7 @@ def rollout(
 def rollout_batch(
     env: Any,
     env_params: Any,
-    policy: Policy,
+    policy: RolloutPolicy,
     inputs: Any,
     keys: jax.Array,
     num_steps: int | None = None,
@@ -150,7 +152,7 @@ def rollout_batch(
 def rollout_inputs(
     env: Any,
     env_params: Any,
-    policy: Policy,
+    policy: RolloutPolicy,
     inputs: Any,
     key: jax.Array,
     rollouts_per_input: int,

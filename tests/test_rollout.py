@@ -163,7 +163,7 @@ def test_trainer_rollouts_and_tests_are_the_same_with_and_without_early_exit():
         assert trainer.early_exit == flag
         state = jax.jit(trainer.init)(jax.random.key(0))
         traj, batch = jax.jit(trainer.collect)(state, jax.random.key(1))
-        tested = jax.jit(trainer.evaluate)(state, trainer.test_inputs())
+        tested = jax.jit(trainer.test_returns)(state, trainer.test_inputs())
         out.append((traj.reward, traj.mask, batch.returns, tested))
     for a, b in zip(*out, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)

@@ -17,6 +17,7 @@ import pytest
 import train as cli
 from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
+from idb_jax.plot import plot_run
 from idb_jax.runs import load_run, read_jsonl
 from idb_jax.trainer import TrainingDiverged
 from tests.conftest import tiny_config
@@ -60,6 +61,8 @@ def test_a_run_folder_holds_config_logs_checkpoints_and_a_plot(finished_run):
         run["evaluations"]["test_return"][0], result.evaluations["test_return"].mean(-1)
     )
     assert set(run["heuristics"]) == set(result.heuristics)
+    assert not (path / "plots" / "learning_curve.png").exists()  # train() draws no figures
+    assert plot_run(path) == path / "plots" / "learning_curve.png"
     assert (path / "plots" / "learning_curve.png").stat().st_size > 10_000
     assert sorted(int(p.name) for p in (path / "checkpoints").iterdir()) == [4, 6]
 
@@ -99,8 +102,8 @@ class PoisonedUpdate(Trainer):
 class PoisonedFirstTest(Trainer):
     """The untrained policy scores NaN on the test inputs (iteration 0)."""
 
-    def evaluate(self, state, test_inputs):
-        return super().evaluate(state, test_inputs) * jnp.nan
+    def test_returns(self, state, test_inputs):
+        return super().test_returns(state, test_inputs) * jnp.nan
 
 
 @pytest.mark.parametrize(
@@ -152,6 +155,7 @@ def test_cli_saves_a_config_and_runs_from_it_with_overrides(tmp_path, capsys):
     assert TrainConfig.load(run_dir / "config.json") == cfg
     assert [r["iteration"] for r in read_jsonl(run_dir / "metrics.jsonl")] == [1, 2]
     assert [e["iteration"] for e in read_jsonl(run_dir / "evaluations.jsonl")] == [0, 2]
+    assert (run_dir / "plots" / "learning_curve.png").stat().st_size > 10_000  # the CLI draws it
 
 
 TINY_FLAGS = [

@@ -30,7 +30,7 @@ class BaselineBatch(NamedTuple):
     returns: jax.Array  # [n, k, T], discounted return-to-go (scaled), 0 where masked
     mask: jax.Array  # [n, k, T], 1 for steps taken before the episode ended
     input_features: jax.Array  # [n, T, F], env.input_features of each input sequence
-    input_index: jax.Array  # [n] int32, index into the fixed input pool (multi), else 0
+    input_index: jax.Array  # [n] int32, index into the input pool (multi), else 0
     key: jax.Array  # randomness a baseline may use (meta's subsample of steps)
 
 
@@ -42,8 +42,10 @@ class EnvSpec(NamedTuple):
 
 class Baseline(abc.ABC):
     name: ClassVar[str]
-    #: N input sequences fixed before training (appendix I); None: fresh inputs every iteration
-    num_fixed_inputs: int | None = None
+    #: The size N of the input pool: N input sequences fixed before training that every
+    #: iteration draws from, one value network each (``multi``, appendix I). None: no pool,
+    #: fresh input sequences every iteration.
+    num_value_networks: int | None = None
 
     @abc.abstractmethod
     def init(self, key: jax.Array, spec: EnvSpec) -> Any:

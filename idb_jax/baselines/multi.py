@@ -1,10 +1,11 @@
 """``multi``: N value networks for N input sequences fixed before training (appendix I).
 
-Training draws its inputs only from the N sequences (``num_fixed_inputs``); the baseline of a
-rollout of sequence ``i`` is ``V_{theta_i}``, and each iteration updates the networks of the
-sequences it rolled out (Algorithm 2, line 6). The N parameter sets are stacked on a leading
-axis and applied with vmap; the trainer draws distinct sequences per iteration, so each
-selected network gets exactly one update (``epochs`` Adam steps).
+Training draws its inputs only from those N sequences, the input pool
+(``TrainState.input_pool``, N = ``num_value_networks``); the baseline of a rollout of sequence
+``i`` is ``V_{theta_i}``, and each iteration updates the networks of the sequences it rolled
+out (Algorithm 2, line 6). The N parameter sets are stacked on a leading axis and applied with
+vmap; the trainer draws distinct sequences per iteration, so each selected network gets exactly
+one update (``epochs`` Adam steps).
 
 For a fixed input sequence the return-to-go is mostly a function of the step (a burst of large
 jobs at step 300 lowers every return before it), with jumps a network of the observation alone
@@ -32,20 +33,20 @@ class MultiValueBaseline(TimedInputs, Baseline):
         self,
         hidden_sizes: Sequence[int],
         learning_rate: float,
-        num_networks: int,
+        num_value_networks: int,
         time_frequencies: int = 0,
         epochs: int = 1,
         huber_delta: float | None = None,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
         self.optimizer = optax.adam(learning_rate)
-        self.num_fixed_inputs = num_networks
+        self.num_value_networks = num_value_networks
         self.time_frequencies = time_frequencies
         self.epochs = epochs
         self.huber_delta = huber_delta
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
-        keys = jax.random.split(key, self.num_fixed_inputs)
+        keys = jax.random.split(key, self.num_value_networks)
         x = jnp.zeros((self.input_size(spec),))
         params = jax.vmap(lambda k: self.net.init(k, x))(keys)
         return ValueState(params, jax.vmap(self.optimizer.init)(params))

@@ -1,0 +1,409 @@
+"""The host loop of a run: ``train`` drives the compiled chunks of ``idb_jax.trainer``.
+
+``train`` lays out the members (seeds, times the settings of a sweep: ``idb_jax.sweep``) and
+their placement on the devices (``idb_jax.sharding``), tests the heuristics once, then runs
+chunk after chunk of ``eval_every`` iterations, dispatching the next chunk before it logs,
+checkpoints and checks the last one, so the device never waits for the host. Between chunks it
+guards the run: a NaN or inf in a metric or a learned parameter stops it with
+``TrainingDiverged`` (``History`` holds what was measured up to then, and the run folder its
+last good checkpoint), and a policy gradient stuck at exactly zero warns with
+``PolicyStalledWarning``. It draws no figures: ``python -m idb_jax.plot RUN`` (or
+``train.py``, after each run) does.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from idb_jax import sharding
+from idb_jax.config import TrainConfig
+from idb_jax.evaluate import heuristic_test_returns
+from idb_jax.sweep import check_sweep, make_sweep
+from idb_jax.trainer import STATE_PARTS, Trainer, TrainState
+
+
+class TrainingDiverged(FloatingPointError):
+    """A metric or a learned parameter became NaN or infinite."""
+
+
+class PolicyStalledWarning(RuntimeWarning):
+    """The policy gradient has been exactly zero for ``STALL_ITERATIONS`` iterations in a row:
+    the policy no longer learns (collapsed to a deterministic policy, or dead gradients)."""
+
+
+STALL_ITERATIONS = 5  # consecutive iterations of policy_stalled before the warning
+COLLAPSED_ENTROPY = 1e-3  # nats per step: below it (discrete actions), "collapsed"
+
+
+class StallTracker:
+    """Per member, how many iterations in a row (up to now) the metric ``policy_stalled``
+    was 1; ``warning()`` describes the worst member once that reaches ``STALL_ITERATIONS``."""
+
+    def __init__(self, members: int, discrete: bool, describe: Callable[[int], str]):
+        self.run = np.zeros(members, np.int64)
+        self.entropy = np.full(members, np.nan)
+        self.discrete, self.describe = discrete, describe
+        self.warned = False
+
+    def add(self, metrics: dict[str, np.ndarray]) -> None:
+        """``metrics``: ``[members, iterations]`` arrays of consecutive iterations."""
+        stalled = metrics.get("policy_stalled")
+        if stalled is None:
+            return
+        for i in range(stalled.shape[1]):
+            self.run = np.where(stalled[:, i] > 0, self.run + 1, 0)
+        if "entropy" in metrics:
+            self.entropy = metrics["entropy"][:, -1]
+
+    def warning(self) -> str | None:
+        if self.run.max(initial=0) < STALL_ITERATIONS:
+            return None
+        m = int(np.argmax(self.run))
+        count = int((self.run >= STALL_ITERATIONS).sum())
+        others = f" and {count - 1} other member(s)" if count > 1 else ""
+        collapsed = self.discrete and self.entropy[m] < COLLAPSED_ENTROPY
+        what = (
+            f"policy collapsed (entropy {self.entropy[m]:.2g})"
+            if collapsed
+            else "policy gradient vanished"
+        )
+        return (
+            f"{what}: the policy gradient has been exactly 0 for the last {int(self.run[m])} "
+            f"iterations ({self.describe(m)}{others}), so the policy no longer learns; lower "
+            f"the learning rate or raise the entropy bonus"
+        )
+
+
+_ENV_HINT = (
+    "The environment's observations or rewards are NaN or overflow float32 before any "
+    "learning: check env_kwargs (e.g. a size or scale near float32's limit) and the inputs"
+)
+
+
+class TrainResult(NamedTuple):
+    params: Any  # policy parameters and observation statistics (a leading seed axis if >1)
+    metrics: dict[str, np.ndarray]  # per iteration: [num_iterations] or [num_seeds, num_iterations]
+    evaluations: dict[str, np.ndarray]  # "iteration": [E], "test_return": [(S,) E, num_test]
+    heuristics: dict[str, np.ndarray]  # heuristic name -> test returns [num_test_inputs]
+    state: TrainState
+    run_dir: Path | None = None  # the run folder, when the run wrote one
+    sweep: Any = None  # the Sweep whose members are the leading axis, when sweeping
+
+
+class History:
+    """What a run has measured so far, per seed: the per-iteration metrics and the test
+    returns of every evaluation. It is saved with each checkpoint, so a resumed run returns
+    the whole history."""
+
+    def __init__(self, arrays: dict[str, np.ndarray] | None = None):
+        arrays = arrays or {}
+        self.metrics = {
+            k.removeprefix("metrics/"): [v] for k, v in arrays.items() if k.startswith("metrics/")
+        }
+        self.eval_iteration = [int(i) for i in arrays.get("eval_iteration", [])]
+        self.test_return = list(np.moveaxis(arrays["test_return"], 1, 0)) if arrays else []
+
+    @property
+    def iterations(self) -> int:
+        return self.eval_iteration[-1] if self.eval_iteration else 0
+
+    def add_metrics(self, metrics: dict[str, np.ndarray]) -> None:
+        for k, v in metrics.items():
+            self.metrics.setdefault(k, []).append(v)
+
+    def add_evaluation(self, iteration: int, test_return: np.ndarray) -> None:
+        self.eval_iteration.append(iteration)
+        self.test_return.append(test_return)
+
+    def metric_arrays(self, num_iterations: int) -> dict[str, np.ndarray]:
+        return {k: np.concatenate(v, 1)[:, :num_iterations] for k, v in self.metrics.items()}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {f"metrics/{k}": v for k, v in self.metric_arrays(self.iterations).items()}
+        out["eval_iteration"] = np.asarray(self.eval_iteration)
+        out["test_return"] = np.stack(self.test_return, axis=1)
+        return out
+
+
+def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) -> tuple | None:
+    """``(iteration offset in the chunk, seed, quantity)`` of the first non-finite value."""
+    bad = []
+    for name, values in metrics.items():
+        seeds, iters = np.nonzero(~np.isfinite(values))
+        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
+    for name, ok in finite.items():
+        seeds, iters = np.nonzero(~ok)
+        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
+    return min(bad) if bad else None
+
+
+def _finite_members(tree: Any, members: int) -> np.ndarray:
+    """``[members]``: whether each member's floating-point values in ``tree`` (leaves with a
+    leading member axis, already on the host) are all finite."""
+    ok = np.ones(members, bool)
+    for leaf in jax.tree.leaves(tree):
+        value = np.asarray(leaf)
+        if np.issubdtype(value.dtype, np.inexact):
+            ok &= np.isfinite(value.reshape(members, -1)).all(1)
+    return ok
+
+
+def _chunk_rows(
+    metrics: dict[str, np.ndarray],
+    first: int,
+    env_steps: float,
+    num_iterations: int,
+    settings: int,
+) -> tuple[list[dict], float]:
+    """Per-iteration log rows (means over seeds) of a chunk that starts after ``first``
+    iterations and ``env_steps`` steps per seed; a sweep gets one row per iteration and
+    setting (a ``setting`` column indexes the run folder's sweep.json)."""
+    rows = []
+    length = min(next(iter(metrics.values())).shape[1], num_iterations - first)
+    grouped = {k: v.reshape(settings, -1, v.shape[1]) for k, v in metrics.items()}
+    for i in range(length):
+        env_steps += float(np.mean(metrics["env_steps"][:, i]))
+        for g in range(settings):
+            row = {"iteration": first + i + 1, "env_steps": env_steps}
+            if settings > 1:
+                row["setting"] = g
+            row.update(
+                {k: float(np.mean(v[g, :, i])) for k, v in grouped.items() if k != "env_steps"}
+            )
+            rows.append(row)
+    return rows, env_steps
+
+
+def train(
+    cfg: TrainConfig,
+    progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
+    trainer: Trainer | None = None,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
+    tensorboard: bool = False,
+    devices: list | None = None,
+    sweep: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train ``cfg.num_seeds`` seeds in one program.
+
+    ``sweep={"entropy_start": [1.0, 0.1], ...}`` trains every combination of the values (of
+    fields in ``SWEEPABLE``) times ``num_seeds`` seeds, all in the same program; the results'
+    leading axis is then the members of ``result.sweep`` (see ``Sweep``).
+
+    ``progress_fn(iteration, info)`` is called after every chunk of ``eval_every`` iterations
+    with that chunk's metrics (means over the chunk and the seeds), ``test_return`` (the
+    latest test), ``env_steps`` (per seed, so far) and ``seconds`` (since the start); the first
+    call also gets ``compile_seconds``, the time spent compiling the training chunk.
+    ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
+    ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
+    checkpoint and ends where an uninterrupted run would. ``devices``: spread the seeds (or the
+    input sequences) over these devices (default: all; ``idb_jax.sharding``). ``trainer``: a
+    ``Trainer`` of ``cfg`` to run (a subclass, say); train runs ``trainer.with_placement(plan)``
+    for the devices' plan, which is the trainer itself on one device. A NaN or inf in a metric
+    or a parameter stops the run with ``TrainingDiverged``, naming the iteration and the
+    quantity; the run folder keeps the last good checkpoint. No figures are drawn:
+    ``idb_jax.plot.plot_run(run_dir)`` draws the learning curve of the folder.
+    """
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
+    if resume and run_dir is None:
+        raise ValueError("resume=True needs run_dir, the folder of the run to continue")
+    if resume and not (Path(run_dir) / "checkpoints").is_dir():
+        raise FileNotFoundError(
+            f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
+        )
+    check_sweep(cfg, sweep)  # before any JAX work
+    if resume:
+        from idb_jax.runs import check_resume
+
+        check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
+    start_time = time.perf_counter()
+    members = make_sweep(cfg, sweep)
+    placement = sharding.plan(cfg, devices, members.size)
+    # A new trainer checks the environment's parameters here.
+    trainer = Trainer(cfg, placement) if trainer is None else trainer.with_placement(placement)
+    if run_dir is not None:
+        from idb_jax.runs import check_writable
+
+        check_writable(Path(run_dir))  # and its checkpoints/, before the program compiles
+
+    def member(values: dict[str, jax.Array]) -> Trainer:
+        return trainer.with_swept(values) if values else trainer
+
+    def which(index: int) -> str:
+        """Member ``index`` in words: its seed (and sweep setting)."""
+        setting = members.settings[index // cfg.num_seeds]
+        return f"seed {cfg.seed + index % cfg.num_seeds}" + (f", {setting}" if setting else "")
+
+    # On several hosts the seed axis spans processes: gather it everywhere to log it.
+    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
+
+    writer = checkpoints = None
+    if run_dir is not None:
+        from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
+        from idb_jax.runs import RunWriter
+
+        run_dir = Path(run_dir)
+        writer = RunWriter(run_dir, cfg, tensorboard=tensorboard, sweep=members.settings)
+        checkpoints = Checkpointer(run_dir / "checkpoints")
+
+    test_inputs = placement.replicate(trainer.test_inputs())
+    values = {k: jnp.asarray(v) for k, v in members.values.items()}
+    init = jax.vmap(lambda v, key: member(v).init(key))
+    if resume:
+        template = jax.eval_shape(init, values, members.keys)
+        state, arrays = checkpoints.restore(template)
+        state, history = placement.place_state(state), History(arrays)
+    else:
+        state = placement.place_state(jax.jit(init)(values, members.keys))
+        history = History()
+        # The initial state (its observation statistics come from a batch of the untrained
+        # policy) and the first test below are checked like every chunk, before anything is
+        # written: a NaN at iteration 0 must not become the "last good" checkpoint.
+        parts = fetch({k: getattr(state, k) for k in STATE_PARTS})
+        ok = {k: _finite_members(v, members.size)[:, None] for k, v in parts.items()}
+        bad = _first_bad({}, ok)
+        if bad is not None:
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(bad[1])}), before any update: the "
+                f"initial {bad[2]} is NaN or infinite. {_ENV_HINT}"
+            )
+    heuristics = heuristic_test_returns(trainer, test_inputs)
+    for name, returns in heuristics.items():
+        if not np.all(np.isfinite(returns)):
+            raise TrainingDiverged(
+                f"the heuristic {name!r} scores NaN or infinite test returns on {cfg.env}, so "
+                f"the environment itself is not finite. {_ENV_HINT}"
+            )
+
+    chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
+    chunk = functools.partial(chunk, values)
+    if not resume:
+        first_test = jax.jit(
+            jax.vmap(lambda v, s, z: member(v).test_returns(s, z), in_axes=(0, 0, None))
+        )(values, state, test_inputs)
+        first_test = np.asarray(fetch(first_test))
+        ok = _finite_members(first_test, members.size)
+        if not ok.all():
+            raise TrainingDiverged(
+                f"training diverged at iteration 0 ({which(int(np.argmin(ok)))}), before any "
+                f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
+            )
+        history.add_evaluation(0, first_test)
+    if writer is not None:
+        writer.start(heuristics, history.iterations if resume else None)
+        if not resume:
+            writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
+            checkpoints.save(0, state, history.arrays())
+    env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
+    total = cfg.num_iterations
+    stalls = StallTracker(members.size, trainer.env.discrete, which)
+    stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
+    # jit compiles on the first call, before it dispatches: this call's time is the compile
+    compile_start = time.perf_counter()
+    pending = chunk(state, test_inputs) if history.iterations < total else None
+    compile_seconds: float | None = time.perf_counter() - compile_start
+    try:
+        while pending is not None:
+            new_state, metrics, test_returns, finite = pending
+            first = history.iterations
+            done = min(first + cfg.eval_every, total)
+            # Dispatch the next chunk before the host work on this one (logging, checkpoint),
+            # so the device never waits for the host.
+            pending = chunk(new_state, test_inputs) if done < total else None
+            metrics, test_returns, finite = fetch((metrics, test_returns, finite))
+            span = done - first
+            finite = {k: v[:, :span] for k, v in finite.items()}
+            tested = _finite_members(test_returns, members.size)[:, None]  # after the chunk
+            finite["test_return"] = np.concatenate(
+                [np.ones((members.size, span - 1), bool), tested], axis=1
+            )
+            bad = _first_bad({k: v[:, :span] for k, v in metrics.items()}, finite)
+            if bad is not None:
+                offset, index, quantity = bad
+                where = ""
+                if checkpoints is not None:
+                    if checkpoints.latest() != first:
+                        checkpoints.save(first, state, history.arrays())
+                    where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
+                raise TrainingDiverged(
+                    f"training diverged at iteration {first + offset + 1} ({which(index)}): "
+                    f"{quantity} became NaN or infinite{where}. Lower the "
+                    f"learning rates, set max_grad_norm, or check the inputs for NaN"
+                )
+            history.add_metrics(metrics)
+            history.add_evaluation(done, test_returns)
+            stalls.add({k: v[:, :span] for k, v in metrics.items()})
+            stalled = stalls.warning()
+            if stalled is not None and not stalls.warned:
+                warnings.warn(stalled, PolicyStalledWarning, stacklevel=2)
+                stalls.warned = True
+            rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
+            if writer is not None:
+                writer.log(
+                    rows, _evaluation_row(done, env_steps, test_returns, len(members.settings))
+                )
+                if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
+                    checkpoints.save(done, new_state, history.arrays())
+            state = new_state
+            if progress_fn is not None:
+                summary = {k: float(np.mean(v[:, : done - first])) for k, v in metrics.items()}
+                summary["test_return"] = float(np.mean(test_returns))
+                summary["env_steps"] = env_steps
+                summary["seconds"] = time.perf_counter() - start_time
+                if stalled is not None:
+                    summary["warning"] = stalled
+                if compile_seconds is not None:  # the first call only
+                    summary["compile_seconds"], compile_seconds = compile_seconds, None
+                progress_fn(done, summary)
+    finally:
+        if writer is not None:
+            writer.close()
+            checkpoints.close()
+
+    metrics = history.metric_arrays(cfg.num_iterations)
+    evaluations = {
+        "iteration": np.asarray(history.eval_iteration),
+        "test_return": np.stack(history.test_return, axis=1),
+    }
+    params = (state.policy_params, state.obs_stats)
+    if members.size == 1:
+        metrics = {k: v[0] for k, v in metrics.items()}
+        evaluations["test_return"] = evaluations["test_return"][0]
+        params = jax.tree.map(lambda x: x[0], params)
+    return TrainResult(
+        params, metrics, evaluations, heuristics, state, run_dir, members if sweep else None
+    )
+
+
+def _process_allgather(tree: Any) -> Any:
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def _evaluation_row(
+    iteration: int, env_steps: float, test_returns: np.ndarray, settings: int = 1
+) -> dict:
+    """Mean test return of each member (seed, or setting x seed of a sweep), and over them."""
+    per_seed = np.asarray(test_returns).mean(-1)
+    row = {
+        "iteration": iteration,
+        "env_steps": env_steps,
+        "test_return_mean": float(per_seed.mean()),
+        "test_return_std": float(per_seed.std()),
+        "test_return_per_seed": per_seed.tolist(),
+    }
+    if settings > 1:
+        row["test_return_per_setting"] = per_seed.reshape(settings, -1).mean(1).tolist()
+    return row
