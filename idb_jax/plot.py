@@ -1,5 +1,7 @@
 """Plots from run folders: ``python -m idb_jax.plot RUN [RUN ...] [--out DIR]``.
 
+This module reads run folders and checkpoints; the drawing itself is ``idb_jax.figures``.
+
 - every run: its learning curve (test reward against environment steps, mean over seeds with
   one standard deviation shaded, the heuristics as lines) in ``RUN/plots/``;
 - several runs of one environment: one figure comparing them (e.g. one run per baseline);
@@ -22,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from idb_jax import plots
+from idb_jax import figures
 from idb_jax.runs import load_run
 
 
@@ -44,7 +46,7 @@ def plot_run(path: str | Path) -> Path:
             ", ".join(f"{k}={v:g}" for k, v in setting.items()): (ev["env_steps"], y)
             for setting, y in zip(run["sweep"], per_setting, strict=True)
         }
-    return plots.learning_curves(
+    return figures.learning_curves(
         curves,
         run["heuristics"],
         Path(path) / "plots" / "learning_curve.png",
@@ -57,7 +59,7 @@ def _explained(runs: list[tuple[str, dict[str, Any]]]) -> dict[str, dict[str, tu
     out: dict[str, dict[str, tuple]] = {}
     for label, run in runs:
         m = run["metrics"]
-        for quantity in plots.EXPLAINED:
+        for quantity in figures.EXPLAINED:
             if quantity in m and "setting" not in m:
                 out.setdefault(quantity, {})[label] = (m["iteration"], m[quantity])
     return out
@@ -70,7 +72,7 @@ def plot_explained_variance(path: str | Path) -> Path | None:
     curves = _explained([(cfg.baseline, run)])
     if not curves:
         return None
-    return plots.explained_variance_curves(
+    return figures.explained_variance_curves(
         curves,
         Path(path) / "plots" / "explained_variance.png",
         title=f"{cfg.env}: {cfg.algo} + {cfg.baseline}",
@@ -99,14 +101,14 @@ def compare_runs(paths: list[Path], out: Path) -> list[Path]:
                 label = f"{label} ({run['path'].name})"
             curves[label] = (run["evaluations"]["env_steps"], run["evaluations"]["test_return"])
         written.append(
-            plots.learning_curves(
+            figures.learning_curves(
                 curves, group[0]["heuristics"], out / f"{env}_learning_curves.png", title=title
             )
         )
         explained = _explained([(_label(run, group), run) for run in group])
         if explained:
             written.append(
-                plots.explained_variance_curves(
+                figures.explained_variance_curves(
                     explained, out / f"{env}_explained_variance.png", title=title
                 )
             )
@@ -119,7 +121,8 @@ def restore_policy(path: Path) -> tuple[Any, Any]:
     import jax
 
     from idb_jax.checkpoint import Checkpointer
-    from idb_jax.trainer import Trainer, seed_keys
+    from idb_jax.keys import seed_keys
+    from idb_jax.trainer import Trainer
 
     cfg = load_run(path)["config"]
     trainer = Trainer(cfg)
@@ -135,9 +138,9 @@ def restore_policy(path: Path) -> tuple[Any, Any]:
 
 def heatmap(path: Path) -> Path:
     trainer, params = restore_policy(path)
-    grid, extent = plots.policy_grid(trainer, params)
+    grid, extent = figures.policy_grid(trainer, params)
     cfg = trainer.cfg
-    return plots.policy_heatmaps(
+    return figures.policy_heatmaps(
         {cfg.baseline: grid},
         extent,
         path / "plots" / "policy_heatmap.png",
@@ -180,7 +183,7 @@ def abr_session(path: Path, test_index: int = 0) -> Path:
     t = np.concatenate([times + lap * period for lap in range(laps)]) - float(z.start_s)
     b = np.tile(bw, laps)
     keep = (t >= -1e-6) & (t <= end)
-    return plots.abr_timeline(info, (t[keep], b[keep]), path / "plots" / "abr_timeline.png")
+    return figures.abr_timeline(info, (t[keep], b[keep]), path / "plots" / "abr_timeline.png")
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
@@ -226,10 +229,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
         written += compare_runs(args.runs, out)
     if args.pg_variance is not None:
         lines = args.pg_variance.read_text().strip().splitlines()
-        written.append(plots.pg_variance_bars(json.loads(lines[-1]), out / "pg_variance.png"))
+        written.append(figures.pg_variance_bars(json.loads(lines[-1]), out / "pg_variance.png"))
         details = json.loads(lines[-2])["details"] if len(lines) > 1 else {}
         if details and all("checkpoints" in d for d in details.values()):
-            written.append(plots.pg_variance_curves(details, out / "pg_variance_curves.png"))
+            written.append(figures.pg_variance_curves(details, out / "pg_variance_curves.png"))
     for path in written:
         print(path)
     return written
