@@ -26,22 +26,20 @@ import json
 import math
 import random
 import statistics
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-import envs  # noqa: E402
-from envs import heuristics  # noqa: E402
+import envs
+from benchmarks.timing import compile_then_time
+from envs import heuristics
 
 # (env, params, one input sequence as numpy arrays, policy name, seed) -> (return, steps)
 ReferenceRunner = Callable[[Any, Any, Any, str, int], tuple[float, int]]
@@ -175,17 +173,8 @@ def bench_reference(bench: EnvBench, env, params, policy: str, seconds: float, s
 def bench_jax(rollout, env, params, batch: int, repeats: int, seed: int, max_seconds: float):
     inputs = sample_batch(env, params, jax.random.key(seed), batch)
     keys = jax.random.split(jax.random.key(seed + 1), batch)
-    t0 = time.perf_counter()
-    returns = jax.block_until_ready(rollout(keys, inputs))  # compile and warm up
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(rollout(keys, inputs))
-        times.append(time.perf_counter() - t0)
-        if sum(times) > max_seconds:
-            break
-    return times, compile_s, np.asarray(returns, np.float64)
+    timing = compile_then_time(rollout, keys, inputs, repeats=repeats, max_seconds=max_seconds)
+    return timing.times, timing.compile_s, np.asarray(timing.first, np.float64)
 
 
 def main(argv: list[str] | None = None) -> dict:

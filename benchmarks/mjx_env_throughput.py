@@ -15,31 +15,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-import envs  # noqa: E402
-from envs.mjx import physics  # noqa: E402
+import envs
+from benchmarks.timing import compile_then_time
+from envs.mjx import physics
 
 
 def best_time(fn, *args) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(2):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return min(times), first
+    """The best of two timed calls, and the first call's time (compiling)."""
+    timing = compile_then_time(fn, *args, repeats=2)
+    return timing.best, timing.compile_s
 
 
 def bench_env(name: str, batch: int, steps: int) -> dict:

@@ -50,11 +50,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
+from benchmarks.timing import compile_then_time
+from idb_jax import TrainConfig, Trainer, train
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
 # Brax's trainers pmap over an axis of this name; the stand-ins shard over a mesh axis of the
@@ -235,12 +235,9 @@ def run_ours(baseline: str, args) -> dict:
         "steady": _steady(valid["interval_steps_per_s"]),
     }
     if args.measure_eval and len(calls) >= 2:
-        evaluate = jax.jit(jax.vmap(trainer.test_returns, in_axes=(0, None)))
+        test_returns = jax.jit(jax.vmap(trainer.test_returns, in_axes=(0, None)))
         test_inputs = trainer.test_inputs()
-        jax.block_until_ready(evaluate(result.state, test_inputs))
-        t = time.perf_counter()
-        jax.block_until_ready(evaluate(result.state, test_inputs))
-        eval_s = time.perf_counter() - t
+        eval_s = compile_then_time(test_returns, result.state, test_inputs, repeats=1).best
         timed_chunks = len(calls) - 1
         train_s = max(simulated["timed_s"] - timed_chunks * eval_s, 1e-12)
         steps = calls[-1]["simulated"] - calls[0]["simulated"]

@@ -54,23 +54,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from envs import grid_world  # noqa: E402
-from envs.heuristics import coin_flip  # noqa: E402
-from idb_jax import TrainConfig, Trainer  # noqa: E402
-from idb_jax.baselines import make_baseline  # noqa: E402
-from idb_jax.baselines.base import (  # noqa: E402
+from envs import grid_world
+from envs.heuristics import coin_flip
+from idb_jax import TrainConfig, Trainer
+from idb_jax.baselines import make_baseline
+from idb_jax.baselines.base import (
     explained_variance,
     input_explained_variance,
     masked_mean,
     within_input_explained_variance,
 )
-from idb_jax.returns import discounted_returns  # noqa: E402
-from idb_jax.rollout import rollout  # noqa: E402
-from idb_jax.trainer import TrainState, train_key  # noqa: E402
+from idb_jax.returns import discounted_returns
+from idb_jax.rollout import rollout
+from idb_jax.trainer import TrainState, train_key
 
 BASELINES = ("none", "state", "group", "multi", "meta", "lstm")
 MEASURE_STREAM = 7  # measured batches: fold_in(key(seed), MEASURE_STREAM), apart from training
@@ -433,9 +432,9 @@ def main(argv: list[str] | None = None) -> dict:
                     f"{a['monte_carlo'][k]:.4f}"
                 )
     if args.plot is not None:
-        from idb_jax import plots
+        from idb_jax import figures
 
-        print(f"wrote {plots.pg_variance_curves(details, args.plot)}")
+        print(f"wrote {figures.pg_variance_curves(details, args.plot)}")
     if args.json:
         print(json.dumps({"details": details}))
         print(json.dumps(results))

@@ -25,12 +25,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from benchmarks.reproduce_common import baseline_config, train_baseline  # noqa: E402
-from idb_jax.plots import learning_curves, policy_grid, policy_heatmaps  # noqa: E402
+from benchmarks.reproduce_common import baseline_config, train_baseline
+from idb_jax.figures import learning_curves, policy_grid, policy_heatmaps
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
 FIGURES = {"load_balance_2": "figure 2b (right)", "load_balance": "figure 5 (left)"}

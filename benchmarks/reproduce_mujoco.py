@@ -46,12 +46,11 @@ from typing import Any
 import jax
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
-from idb_jax.plots import learning_curves  # noqa: E402
+from idb_jax import TrainConfig, Trainer, train
+from idb_jax.figures import learning_curves
 
 ENVS = ("walker2d_wind", "halfcheetah_tiles", "arm7dof_tracking", "walker2d_wind_pomdp")
 BASELINES = ("state", "group", "multi", "meta")

@@ -30,11 +30,13 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from idb_jax.plots import learning_curves  # noqa: E402
-from idb_jax.runs import load_run  # noqa: E402
+from idb_jax.figures import learning_curves
+from idb_jax.runs import load_run
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def command(args, baseline: str, run_dir: Path) -> list[str]:

@@ -15,16 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
+from idb_jax import TrainConfig, Trainer, train
 
 WORKLOADS = {
     "load_balance_meta": dict(env="load_balance", baseline="meta"),

@@ -17,20 +17,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-from idb_jax import TrainConfig, Trainer  # noqa: E402
-from idb_jax.trainer import seed_keys  # noqa: E402
+from benchmarks.timing import compile_then_time
+from idb_jax import TrainConfig, Trainer
+from idb_jax.keys import seed_keys
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
 
@@ -43,20 +40,14 @@ def measure(cfg: TrainConfig, iterations: int, repeats: int) -> dict:
 
     run = jax.jit(jax.vmap(run))
     state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-    t0 = time.perf_counter()
-    state, metrics = jax.block_until_ready(run(state))
-    compile_s = time.perf_counter() - t0
-    steps = float(np.sum(metrics["env_steps"]))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, metrics = jax.block_until_ready(run(state))
-        times.append(time.perf_counter() - t0)
-    seconds = statistics.median(times)
+    # each timed run continues from the state the last one reached
+    timing = compile_then_time(run, state, repeats=repeats, carry=lambda out: (out[0],))
+    steps = float(np.sum(timing.first[1]["env_steps"]))
+    seconds = timing.median
     return {
         "steps_per_s": steps / seconds,
         "seconds_per_iteration": seconds / iterations,
-        "compile_and_first_run_s": compile_s,
+        "compile_and_first_run_s": timing.compile_s,
         "env_steps_per_iteration": steps / iterations,
     }
 
