@@ -1,4 +1,4 @@
-"""Input-driven environments in pure JAX (``shared/API.md``).
+"""Input-driven environments in pure JAX (the interface: ``envs.base.InputDrivenEnv``).
 
 >>> import jax, envs
 >>> env = envs.make("load_balance")

@@ -6,7 +6,7 @@ Whatever valid input sequence, parameters and actions drive an episode:
 * the episode ends within ``episode_length`` decisions (exactly then for the discrete envs,
   whose decisions are the horizon's steps, the jobs or the chunks), ``done`` never turns back
   to False, and a step after ``done`` returns reward 0 and the final observation again
-  (``shared/API.md``: no silent auto-reset);
+  (``envs.base``: no silent auto-reset);
 * load balancing: work left and queue lengths are never negative, every sojourn time is at
   least the job's service time, and the return is minus the total sojourn time;
 * abr: the buffer stays in ``[0, buffer_cap_s]`` (40 s by default), rebuffering is never
@@ -152,7 +152,7 @@ def check_load_balance(ep: Episode, params, inputs, obs0, out) -> None:
     sojourn = out["sojourn_time"][:jobs]
     service = np.asarray(inputs.job_size) / np.asarray(params.service_rates)[out["server"]]
     assert np.all(sojourn >= service * (1 - 1e-6)), (sojourn, service)
-    # an episode's return is minus the total sojourn time (shared/API.md)
+    # an episode's return is minus the total sojourn time (envs.load_balance)
     total = np.sum(sojourn, dtype=np.float64)
     np.testing.assert_allclose(np.sum(out["reward"], dtype=np.float64), -total, rtol=1e-4)
 

@@ -8,7 +8,8 @@ below):
    Pensieve's ``PACKET_PAYLOAD_PORTION``). ``download_time = link_rtt_s + transfer time``.
    Pensieve adds the RTT to the delay without moving its trace clock; here the trace clock is
    the wall clock, so the RTT's time passes on the trace. Set ``link_rtt_s=0`` and
-   ``packet_payload_portion=1`` for the bare model of ``shared/API.md``.
+   ``packet_payload_portion=1`` for the bare model, in which a chunk's download takes its
+   bytes over the bandwidth and nothing more.
 2. ``rebuffer = max(download_time - buffer, 0)``; ``buffer = max(buffer - download_time, 0) +
    chunk_duration_s``.
 3. A buffer above ``buffer_cap_s`` (40 s) makes the client wait before its next request until

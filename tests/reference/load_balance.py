@@ -8,7 +8,8 @@ from one event to the next while integrating the number of jobs in the system. I
 code and no trick with the JAX env (which books each job's completion in advance and never keeps
 a queue), so agreement between the two is evidence that both are right.
 
-Conventions, the same as the JAX env's (``shared/API.md``, "load_balance exactly"):
+Conventions, the same as the JAX env's (``envs.load_balance`` and the interface of
+``envs.base``):
 
 - A decision is taken at each arrival: ``step(action)`` sends the arriving job to server
   ``action``, then runs the events up to the next arrival. Its reward is minus the integral of
