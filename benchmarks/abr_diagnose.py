@@ -23,14 +23,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-import envs.heuristics  # noqa: E402
-from benchmarks.abr_sessions import test_sessions  # noqa: E402
-from envs.abr.sessions import session_table  # noqa: E402
-from idb_jax import TrainConfig, Trainer, train  # noqa: E402
+import envs.heuristics
+from benchmarks.abr_sessions import test_sessions
+from envs.abr.sessions import session_table
+from idb_jax import TrainConfig, Trainer, train
 
 
 def parse_assignments(items: list[str], parser: argparse.ArgumentParser) -> dict:

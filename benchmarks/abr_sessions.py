@@ -22,25 +22,22 @@ from pathlib import Path
 import jax
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if not __package__:  # run by path: the repository root on sys.path
+    import _bootstrap  # noqa: F401
 
-import envs.heuristics  # noqa: E402
-from envs.abr.sessions import SESSION_COLUMNS, session_stats  # noqa: E402
-from idb_jax import TrainConfig, Trainer  # noqa: E402
-from idb_jax.checkpoint import Checkpointer  # noqa: E402
-from idb_jax.rollout import rollout_batch  # noqa: E402
-from idb_jax.runs import load_run  # noqa: E402
-from idb_jax.trainer import make_sweep, test_key  # noqa: E402
+import envs.heuristics
+from envs.abr.sessions import SESSION_COLUMNS, session_stats
+from idb_jax import TrainConfig, Trainer
+from idb_jax.checkpoint import Checkpointer
+from idb_jax.evaluate import test_trajectories
+from idb_jax.runs import load_run
+from idb_jax.sweep import make_sweep
 
 
 def test_sessions(trainer: Trainer, policy, test_inputs) -> dict[str, np.ndarray]:
-    """``session_stats`` of one rollout per test input, with ``evaluate_policy``'s keys."""
-    num = jax.tree.leaves(test_inputs)[0].shape[0]
-    keys = jax.random.split(jax.random.fold_in(test_key(trainer.cfg.test_seed), 1), num)
-    roll = jax.jit(lambda z: rollout_batch(trainer.env, trainer.env_params, policy, z, keys))
-    traj = roll(test_inputs)
+    """``session_stats`` of one rollout per test input, as the test rollouts of training
+    (``idb_jax.evaluate.test_trajectories``: the same keys for every policy)."""
+    traj = jax.jit(lambda z: test_trajectories(trainer, policy, z))(test_inputs)
     return session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)
 
 

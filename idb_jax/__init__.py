@@ -9,7 +9,8 @@
 
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import evaluate
+from idb_jax.loop import TrainResult, train
 from idb_jax.presets import from_preset
-from idb_jax.trainer import Trainer, TrainResult, train
+from idb_jax.trainer import Trainer
 
 __all__ = ["TrainConfig", "TrainResult", "Trainer", "evaluate", "from_preset", "train"]

@@ -22,13 +22,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from idb_jax.ops import masked_mean
+
 
 class BaselineBatch(NamedTuple):
     obs: jax.Array  # [n, k, T, obs_size], normalized observations
     returns: jax.Array  # [n, k, T], discounted return-to-go (scaled), 0 where masked
     mask: jax.Array  # [n, k, T], 1 for steps taken before the episode ended
     input_features: jax.Array  # [n, T, F], env.input_features of each input sequence
-    input_index: jax.Array  # [n] int32, index into the fixed input pool (multi), else 0
+    input_index: jax.Array  # [n] int32, index into the input pool (multi), else 0
     key: jax.Array  # randomness a baseline may use (meta's subsample of steps)
 
 
@@ -40,8 +42,10 @@ class EnvSpec(NamedTuple):
 
 class Baseline(abc.ABC):
     name: ClassVar[str]
-    #: N input sequences fixed before training (appendix I); None: fresh inputs every iteration
-    num_fixed_inputs: int | None = None
+    #: The size N of the input pool: N input sequences fixed before training that every
+    #: iteration draws from, one value network each (``multi``, appendix I). None: no pool,
+    #: fresh input sequences every iteration.
+    num_value_networks: int | None = None
 
     @abc.abstractmethod
     def init(self, key: jax.Array, spec: EnvSpec) -> Any:
@@ -66,10 +70,6 @@ class Baseline(abc.ABC):
         values = self.values(state, batch)
         state, metrics = self.update(state, batch)
         return values, state, metrics
-
-
-def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
-    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
 def regression_error(
