@@ -151,6 +151,9 @@ def main(argv: list[str] | None = None) -> dict:
         "--entropy-decay-iterations", type=int, default=None,
         help="iterations of the entropy's linear decay (default: the preset's)",
     )  # fmt: skip
+    parser.add_argument(
+        "--eval-mode", choices=("sample", "greedy"), default=None, help="default: the preset's"
+    )
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="200 iterations of 48-chunk videos")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")

@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--entropy-start", type=float, default=None, help="default: the preset's; paper: 1"
     )
+    parser.add_argument(
+        "--entropy-decay-iterations", type=int, default=None, help="default: the preset's"
+    )
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--quick", action="store_true", help="300 iterations of 100-job episodes")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
