@@ -21,6 +21,7 @@ def frozen():
     return pg_variance.run_probe(pg_variance.Probe(cfg, NAMES), [0, 1], 2, 4, 6, False)
 
 
+@pytest.mark.slow  # the fixture: about 70 s on 2 cores (every baseline's probe compiles)
 def test_every_baseline_is_measured_on_the_same_batches(frozen):
     for where in ("pool", "fresh"):
         out = frozen[where]
@@ -38,6 +39,7 @@ def test_every_baseline_is_measured_on_the_same_batches(frozen):
     assert not np.allclose(dev[:, 0], dev[:, 1]) and not np.allclose(dev[0], dev[1])
 
 
+@pytest.mark.slow
 def test_the_frozen_mode_never_moves_the_policy_and_the_training_mode_does():
     cfg = tiny_config("load_balance_2", rollouts_per_input=4)
     probe = pg_variance.Probe(cfg, ["state", "group"])

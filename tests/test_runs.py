@@ -325,6 +325,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow  # 55-86 s on 2 cores (a fresh process compiling for 4 forced devices)
 def test_seeds_or_inputs_sharded_over_four_devices_match_one_device():
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     env = dict(os.environ, XLA_FLAGS=flags.strip(), PYTHONPATH=str(ROOT))
