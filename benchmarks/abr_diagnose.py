@@ -27,23 +27,11 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 import envs.heuristics
-from benchmarks.abr_sessions import test_sessions
+from benchmarks.abr_sessions import heuristic_sessions, member_sessions
+from benchmarks.options import parse_assignments
 from envs.abr.sessions import session_table
 from idb_jax import TrainConfig, Trainer, train
-
-
-def parse_assignments(items: list[str], parser: argparse.ArgumentParser) -> dict:
-    """``["a=1", "b=[64, 64]"]`` -> ``{"a": 1, "b": [64, 64]}`` (values as JSON, else text)."""
-    out = {}
-    for item in items:
-        field, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"expected FIELD=VALUE, got {item!r}")
-        try:
-            out[field.replace("-", "_")] = json.loads(value)
-        except json.JSONDecodeError:
-            out[field.replace("-", "_")] = value
-    return out
+from train import parse_sweep
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -62,12 +50,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
     args = parser.parse_args(argv)
     overrides = parse_assignments(args.set, parser)
-    sweep = {}
-    for item in args.sweep:
-        field, sep, values = item.partition("=")
-        if not sep:
-            parser.error(f"--sweep takes FIELD=V1,V2,..., got {item!r}")
-        sweep[field.replace("-", "_")] = [float(v) for v in values.split(",")]
+    try:
+        sweep = parse_sweep(tuple(args.sweep))
+    except ValueError as e:
+        parser.error(str(e))
     cfg = TrainConfig(
         env="abr",
         algo=args.algo,
@@ -88,10 +74,8 @@ def main(argv: list[str] | None = None) -> dict:
     seconds = time.perf_counter() - start
     trainer = Trainer(cfg)
     test_inputs = trainer.test_inputs()
-    policy_params, obs_stats = result.params
     members = result.sweep.size if result.sweep is not None else cfg.num_seeds
-    if members == 1:
-        policy_params, obs_stats = jax.tree.map(lambda x: x[None], (policy_params, obs_stats))
+    params = result.params if members > 1 else jax.tree.map(lambda x: x[None], result.params)
 
     def labels(m: int) -> str:
         setting = result.sweep.settings[m // cfg.num_seeds] if result.sweep else {}
@@ -100,14 +84,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     rows: dict[str, dict[str, np.ndarray]] = {}
     for mode in ("greedy", "sample"):
-        for m in range(members):
-            p, s = jax.tree.map(lambda x, m=m: x[m], (policy_params, obs_stats))
-            policy = trainer.policy(p, s, mode)
-            rows[f"{args.baseline} {mode} ({labels(m)})"] = test_sessions(
-                trainer, policy, test_inputs
-            )
+        for m, stats in enumerate(member_sessions(trainer, params, mode, test_inputs)):
+            rows[f"{args.baseline} {mode} ({labels(m)})"] = stats
     for name, h in envs.heuristics.for_env("abr").items():
-        rows[name] = test_sessions(trainer, trainer.heuristic_policy(h), test_inputs)
+        rows[name] = heuristic_sessions(trainer, h, test_inputs)
     rows = {k: {c: np.asarray(v) for c, v in r.items()} for k, r in rows.items()}
     title = (
         f"abr, {args.algo} + {args.baseline}, {args.iterations} iterations "

@@ -27,35 +27,32 @@ if not __package__:  # run by path: the repository root on sys.path
 
 import envs.heuristics
 from envs.abr.sessions import SESSION_COLUMNS, session_stats
-from idb_jax import TrainConfig, Trainer
-from idb_jax.checkpoint import Checkpointer
+from idb_jax import Trainer
 from idb_jax.evaluate import test_trajectories
+from idb_jax.plot import restore_members
 from idb_jax.runs import load_run
-from idb_jax.sweep import make_sweep
 
 
-def test_sessions(trainer: Trainer, policy, test_inputs) -> dict[str, np.ndarray]:
+def heuristic_sessions(trainer: Trainer, heuristic, test_inputs) -> dict[str, np.ndarray]:
     """``session_stats`` of one rollout per test input, as the test rollouts of training
     (``idb_jax.evaluate.test_trajectories``: the same keys for every policy)."""
-    traj = jax.jit(lambda z: test_trajectories(trainer, policy, z))(test_inputs)
+    run = jax.jit(lambda z: test_trajectories(trainer, trainer.heuristic_policy(heuristic), z))
+    traj = run(test_inputs)
     return session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)
 
 
-def restore_members(path: Path, cfg: TrainConfig) -> tuple[Trainer, tuple, int]:
-    """The trainer of ``cfg`` and every member's ``(policy_params, obs_stats)`` at the run's
-    last checkpoint (a leading member axis: sweep settings x seeds)."""
-    trainer = Trainer(cfg)
-    sweep = load_run(path)["sweep"]
-    members = make_sweep(cfg, {k: [s[k] for s in sweep] for k in sweep[0]} if sweep else None)
-    values = {k: jax.numpy.asarray(v) for k, v in members.values.items()}
-    init = jax.vmap(lambda v, key: (trainer.with_swept(v) if v else trainer).init(key))
-    template = jax.eval_shape(init, values, members.keys)
-    checkpoints = Checkpointer(path / "checkpoints")
-    try:
-        state, _ = checkpoints.restore(template)
-    finally:
-        checkpoints.close()
-    return trainer, (state.policy_params, state.obs_stats), members.size
+def member_sessions(trainer: Trainer, params, mode: str, test_inputs) -> list[dict]:
+    """``session_stats`` of every member of ``params`` (``(policy_params, obs_stats)`` with a
+    leading member axis) on the test inputs, in one program: the members vmapped."""
+
+    def rollouts(policy_params, obs_stats, z):
+        policy = trainer.policy(policy_params, obs_stats, mode)
+        return test_trajectories(trainer, policy, z)
+
+    traj = jax.jit(jax.vmap(rollouts, in_axes=(0, 0, None)))(*params, test_inputs)
+    stats = session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)
+    members = jax.tree.leaves(params)[0].shape[0]
+    return [{k: v[m] for k, v in stats.items()} for m in range(members)]
 
 
 def summarize(per_member: list[dict[str, np.ndarray]]) -> dict[str, dict[str, float]]:
@@ -71,8 +68,9 @@ def table(rows: dict[str, dict], sessions: int, where: str) -> str:
     lines = [
         f"abr: {sessions} test sessions ({where}); learned policies: mean +- std over seeds",
         "",
-        "| policy | QoE | vs robust_mpc | bitrate (kbps) | rebuffer (s) | switches |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "| policy | QoE | vs robust_mpc | wins vs robust_mpc | bitrate (kbps) | rebuffer (s) "
+        "| switches |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     mpc = rows.get("robust_mpc", {}).get("qoe", {}).get("mean")
     for name, r in rows.items():
@@ -83,7 +81,9 @@ def table(rows: dict[str, dict], sessions: int, where: str) -> str:
             spread = f" +- {std:.{digits}f}" if r["members"] > 1 else ""
             cells.append(f"{mean:.{digits}f}{spread}")
         gain = f"{100 * (r['qoe']['mean'] - mpc) / abs(mpc):+.1f} %" if mpc else "-"
-        lines.append(f"| {name} | {cells[0]} | {gain} | " + " | ".join(cells[1:]) + " |")
+        wins = r.get("wins_vs_robust_mpc")
+        won = f"{wins['wins']} of {wins['pairs']} (median {wins['median']:+.1f})" if wins else ""
+        lines.append(f"| {name} | {cells[0]} | {gain} | {won} | " + " | ".join(cells[1:]) + " |")
     return "\n".join(lines)
 
 
@@ -111,13 +111,10 @@ def main(argv: list[str] | None = None) -> dict:
         if args.num_test_inputs is not None:
             changes["num_test_inputs"] = args.num_test_inputs
         cfg = cfg.replace(**changes)
-        trainer, params, members = restore_members(path, cfg)
+        trainer, params, _ = restore_members(path, cfg)
         test_inputs = trainer.test_inputs()
         for mode in args.modes:
-            stats = []
-            for m in range(members):
-                p, s = jax.tree.map(lambda x, m=m: x[m], params)
-                stats.append(test_sessions(trainer, trainer.policy(p, s, mode), test_inputs))
+            stats = member_sessions(trainer, params, mode, test_inputs)
             name = f"{cfg.algo} + {cfg.baseline} ({mode})"
             rows[name] = summarize(stats)
             per_session[name] = [s["qoe"].tolist() for s in stats]
@@ -125,13 +122,21 @@ def main(argv: list[str] | None = None) -> dict:
         if heuristic_rows is None:  # the same sessions for every run: the first run's
             heuristic_rows = {}
             for name, h in envs.heuristics.for_env("abr").items():
-                stats = test_sessions(trainer, trainer.heuristic_policy(h), test_inputs)
+                stats = heuristic_sessions(trainer, h, test_inputs)
                 heuristic_rows[name] = summarize([stats])
                 per_session[name] = [stats["qoe"].tolist()]
             sessions, first_cfg = cfg.num_test_inputs, cfg
         elif (cfg.test_seed, cfg.num_test_inputs) != (first_cfg.test_seed, sessions):
             parser.error(f"{path} tests on other sessions than {args.runs[0]}")
     rows |= heuristic_rows
+    mpc = np.asarray(per_session.get("robust_mpc", [[]])[0])
+    for name, qoe in per_session.items():
+        if name != "robust_mpc" and mpc.size:  # paired: the same sessions and keys
+            diff = np.asarray(qoe) - mpc
+            rows[name]["wins_vs_robust_mpc"] = {
+                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
+                "median": float(np.median(diff)),
+            }  # fmt: skip
     rows = dict(sorted(rows.items(), key=lambda kv: -kv[1]["qoe"]["mean"]))
     where = f"traces of {args.test_trace_dir}" if args.test_trace_dir else "held-out Norway traces"
     print(table(rows, sessions, where))

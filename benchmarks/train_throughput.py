@@ -25,6 +25,7 @@ import numpy as np
 if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
+from benchmarks.options import parse_assignments
 from benchmarks.timing import compile_then_time
 from idb_jax import TrainConfig, Trainer
 from idb_jax.keys import seed_keys
@@ -75,15 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     args = parser.parse_args(argv)
-    overrides = {}
-    for item in args.set:
-        field, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"--set takes FIELD=VALUE, got {item!r}")
-        try:
-            overrides[field.replace("-", "_")] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[field.replace("-", "_")] = value  # a plain string
+    overrides = parse_assignments(args.set, parser)
 
     results = {}
     for baseline in args.baselines:

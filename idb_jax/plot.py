@@ -115,24 +115,38 @@ def compare_runs(paths: list[Path], out: Path) -> list[Path]:
     return written
 
 
-def restore_policy(path: Path) -> tuple[Any, Any]:
-    """The trainer of a run folder and seed 0's ``(policy_params, obs_stats)`` at its last
-    checkpoint."""
+def restore_members(path: Path, cfg: Any = None) -> tuple[Any, tuple[Any, Any], int]:
+    """A run folder's trainer (for ``cfg``, default the run's config: e.g. the same run with
+    other test inputs), every member's ``(policy_params, obs_stats)`` at its last checkpoint
+    (a leading member axis: sweep settings x seeds) and the number of members."""
     import jax
 
     from idb_jax.checkpoint import Checkpointer
-    from idb_jax.keys import seed_keys
+    from idb_jax.sweep import make_sweep
     from idb_jax.trainer import Trainer
 
-    cfg = load_run(path)["config"]
+    run = load_run(path)
+    cfg = run["config"] if cfg is None else cfg
     trainer = Trainer(cfg)
-    template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(cfg))
-    checkpoints = Checkpointer(path / "checkpoints")
+    sweep = run["sweep"]
+    members = make_sweep(cfg, {k: [s[k] for s in sweep] for k in sweep[0]} if sweep else None)
+    init = jax.vmap(lambda v, key: (trainer.with_swept(v) if v else trainer).init(key))
+    values = {k: jax.numpy.asarray(v) for k, v in members.values.items()}
+    template = jax.eval_shape(init, values, members.keys)
+    checkpoints = Checkpointer(Path(path) / "checkpoints")
     try:
         state, _ = checkpoints.restore(template)
     finally:
         checkpoints.close()
-    params = (state.policy_params, state.obs_stats)
+    return trainer, (state.policy_params, state.obs_stats), members.size
+
+
+def restore_policy(path: Path) -> tuple[Any, Any]:
+    """The trainer of a run folder and its first member's ``(policy_params, obs_stats)`` at
+    its last checkpoint."""
+    import jax
+
+    trainer, params, _ = restore_members(path)
     return trainer, jax.tree.map(lambda x: x[0], params)
 
 

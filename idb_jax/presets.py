@@ -87,8 +87,3 @@ def preset_fields(name: str) -> dict[str, Any]:
 def from_preset(name: str, **overrides: Any) -> TrainConfig:
     """``TrainConfig`` with preset ``name``'s fields, then ``overrides`` on top."""
     return TrainConfig(**{**preset_fields(name), "preset": name, **overrides})
-
-
-def describe() -> str:
-    """One line per preset: its name and what it is (``train.py --help``)."""
-    return "; ".join(f"{name}: {p.description}" for name, p in PRESETS.items())

@@ -8,6 +8,7 @@ up to float32 rounding (``tests/test_abr.py`` checks it against the step's ``inf
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,9 +33,8 @@ def session_stats(
     switched = (action != previous).astype(jnp.float32) * valid
     change = jnp.abs(mbps - params.bitrates_mbps[previous])
     rebuffer = (mbps - params.smoothness_penalty * change - reward) / params.rebuffer_penalty
-    share = jnp.stack(
-        [((action == b) * valid).sum(-1) / chunks for b in range(params.num_bitrates)], -1
-    )
+    share = (jax.nn.one_hot(action, params.num_bitrates) * valid[..., None]).sum(-2)
+    share = share / chunks[..., None]
     out = {
         "qoe": (reward * valid).sum(-1),
         "bitrate_kbps": (params.bitrates_kbps[action] * valid).sum(-1) / chunks,
