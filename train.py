@@ -236,7 +236,6 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
 def main(argv: list[str] | None = None) -> int:
     import jax
 
-    import envs
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
     from idb_jax.loop import TrainingDiverged
@@ -263,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sweep = parse_sweep(run.sweep)
         check_sweep(cfg, sweep)  # the fields and values, before any work
-        env = envs.make(cfg.env, **cfg.env_kwargs)  # and the environment's parameters
+        env = cfg.make_env()  # and the environment's parameters, and its physics
         configs = {cfg.baseline: cfg} | compared_configs(cfg, run)
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done

@@ -50,16 +50,38 @@ def registered() -> list[str]:
     return [n for n, (mod, _, _) in _REGISTRY.items() if _available(mod)]
 
 
+PHYSICS_OPTIONS = ("physics", "physics_threads")
+"""``make``'s options of the MuJoCo environments, which choose how the model is stepped
+(``envs.mjx.physics``) rather than what it is."""
+
+
+def has_physics(name: str) -> bool:
+    """Whether ``name`` is a MuJoCo environment, whose ``make`` takes ``PHYSICS_OPTIONS``
+    (``physics="auto" | "c" | "mjx"``, ``physics_threads``); imports nothing."""
+    return name in _REGISTRY and _REGISTRY[name][0].startswith("envs.mjx.")
+
+
 def make(name: str, **overrides: Any) -> InputDrivenEnv:
     """Build a registered environment; keyword overrides replace default parameters.
 
     Each override is checked against its annotation in the class's ``make_params``
     (``envs.typecheck``: an int size refuses ``True``, a float must be finite in float32, ...)
     before the environment checks its values, and the built parameters' arrays must all be
-    finite (float32): a parameter that overflows is an error here, not a NaN in training."""
+    finite (float32): a parameter that overflows is an error here, not a NaN in training.
+
+    The MuJoCo environments (``has_physics``) also take ``physics`` (``"auto"``, the default:
+    MuJoCo's C engine when JAX computes on the CPU, MJX otherwise; ``"c"``; ``"mjx"``) and
+    ``physics_threads`` (host threads of ``"c"``; default: the CPUs)."""
     if name not in registered():
         raise ValueError(f"unknown env {name!r}; registered envs: {', '.join(registered())}")
     module, cls, defaults = _REGISTRY[name]
+    options = {k: overrides.pop(k) for k in PHYSICS_OPTIONS if k in overrides}
+    if options and not has_physics(name):
+        mujoco_envs = ", ".join(n for n in registered() if has_physics(n))
+        raise ValueError(
+            f"{name} has no physics backend to choose: {' and '.join(options)} apply to the "
+            f"MuJoCo envs ({mujoco_envs})"
+        )
     env_cls = getattr(importlib.import_module(module), cls)
     allowed = [
         p.name
@@ -74,7 +96,7 @@ def make(name: str, **overrides: Any) -> InputDrivenEnv:
         )
     hints = typing.get_type_hints(env_cls.make_params)
     values = check_all(f"{name} parameter ", hints, {**defaults, **overrides})
-    env = env_cls(**values)
+    env = env_cls(**options, **values)
     env.name = name
     _check_finite_params(name, env.default_params)
     return env
@@ -93,4 +115,4 @@ def _check_finite_params(name: str, params: Any) -> None:
             )
 
 
-__all__ = ["InputDrivenEnv", "make", "registered"]
+__all__ = ["PHYSICS_OPTIONS", "InputDrivenEnv", "has_physics", "make", "registered"]

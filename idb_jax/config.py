@@ -88,6 +88,11 @@ class TrainConfig:
     env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
+    physics: Literal["auto", "c", "mjx"] = "auto"
+    """MuJoCo envs: step MuJoCo's C engine (c, CPU only) or MJX (mjx, pure JAX); auto: c when
+    JAX computes on the CPU. config.json records the backend a run got."""
+    physics_threads: int | None = None
+    """MuJoCo envs with physics c: host threads that step the batch (None: the CPUs)."""
     seed: int = 0
     """Training seed (policy init, inputs, actions)."""
     num_seeds: int = 1
@@ -139,6 +144,9 @@ class TrainConfig:
     """trpo: conjugate-gradient iterations for the natural-gradient direction."""
     trpo_cg_damping: float = 0.1
     """trpo: damping added to the Fisher-vector products."""
+    trpo_fisher_every: int = 5
+    """trpo: the Fisher-vector products average over at most 1 in this many of the batch's step
+    slots (every valid step while fewer are valid; OpenAI's trpo_mpi: every 5th step)."""
     trpo_backtrack_steps: int = 10
     """trpo: line-search tries, each shrinking the step by trpo_backtrack_ratio."""
     trpo_backtrack_ratio: float = 0.5
@@ -212,6 +220,17 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+    def make_env(self) -> envs.InputDrivenEnv:
+        """``envs.make`` of this config's env, its ``env_kwargs`` and, for a MuJoCo env, its
+        ``physics`` and ``physics_threads`` (``env_kwargs`` may give them too, consistently)."""
+        kwargs = dict(self.env_kwargs)
+        if envs.has_physics(self.env):
+            if self.physics != "auto":
+                kwargs["physics"] = self.physics
+            if self.physics_threads is not None:
+                kwargs["physics_threads"] = self.physics_threads
+        return envs.make(self.env, **kwargs)
 
     # --- files ---
     def to_dict(self) -> dict[str, Any]:
@@ -319,6 +338,23 @@ def validate(cfg: TrainConfig) -> None:
         cfg.env in envs.registered(),
         f"env={cfg.env!r} is not registered; choose one of: {', '.join(envs.registered())}",
     )
+    if not envs.has_physics(cfg.env):
+        _check(
+            cfg.physics == "auto" and cfg.physics_threads is None,
+            f"physics={cfg.physics!r} and physics_threads={cfg.physics_threads!r} choose how a "
+            f"MuJoCo env is stepped; {cfg.env} has one simulator: leave them at auto and None",
+        )
+    for name in envs.PHYSICS_OPTIONS:
+        given = cfg.env_kwargs.get(name)
+        ours = getattr(cfg, name)
+        _check(
+            given is None or ours in (given, "auto", None),
+            f"env_kwargs gives {name}={given!r} but the config's {name} is {ours!r}; give it once",
+        )
+    _check(
+        cfg.physics_threads is None or cfg.physics_threads >= 1,
+        f"physics_threads must be >= 1 (or None: the CPUs), got {cfg.physics_threads}",
+    )
     _check(
         cfg.preset is None or cfg.preset in PRESETS_NAMES,
         f"preset={cfg.preset!r} is unknown; choose one of: {', '.join(PRESETS_NAMES)}",
@@ -341,6 +377,7 @@ def validate(cfg: TrainConfig) -> None:
         "ppo_epochs",
         "ppo_minibatches",
         "trpo_cg_iterations",
+        "trpo_fisher_every",
         "trpo_backtrack_steps",
     ):
         value = getattr(cfg, name)

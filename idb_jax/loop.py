@@ -254,7 +254,11 @@ def train(
         from idb_jax.runs import RunWriter
 
         run_dir = Path(run_dir)
-        writer = RunWriter(run_dir, cfg, tensorboard=tensorboard, sweep=members.settings)
+        # config.json records the physics backend that "auto" chose (a resume elsewhere then
+        # refuses "c" without a CPU instead of silently switching engines).
+        physics = getattr(trainer.env, "physics", None)
+        recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
+        writer = RunWriter(run_dir, recorded, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
     test_inputs = placement.replicate(trainer.test_inputs())

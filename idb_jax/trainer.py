@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-import envs
 from envs.heuristics import HeuristicPolicy
 from idb_jax.algos import PolicyBatch, make_algorithm
 from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
@@ -62,7 +61,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, placement: Plan | None = None):
         self.cfg = cfg
         self.placement = Plan(None, None) if placement is None else placement
-        self.env = envs.make(cfg.env, **cfg.env_kwargs)
+        self.env = cfg.make_env()
         self.env_params = self.env.default_params
         early = self.env.may_end_early if cfg.early_exit is None else cfg.early_exit
         self.early_exit = bool(early)

@@ -145,6 +145,35 @@ def test_fisher_vector_product_matches_the_explicit_fisher():
     np.testing.assert_allclose(jax.vmap(fvp)(jnp.eye(flat.size)), explicit, atol=1e-5)
 
 
+def test_fisher_steps_keep_every_valid_step_that_fits_else_spread_evenly():
+    """``trpo_fisher_every = 4`` on 64 step slots: 16 slots for the Fisher-vector products.
+    With 10 valid steps all of them are there (so the products are the full batch's, exactly);
+    with 40, 16 of them, spread over the batch in order."""
+    net, dist = CategoricalPolicy((3,), 3), Categorical()
+    trpo = TRPO(net, dist, tiny_config(algo="trpo", trpo_fisher_every=4))
+    steps = jnp.arange(64, dtype=jnp.float32).reshape(4, 16)
+    params = net.init(jax.random.key(3), jnp.zeros(2))
+    obs = jax.random.normal(jax.random.key(4), (4, 16, 2))
+    for valid in (10, 40):
+        mask = jnp.zeros(64).at[jax.random.permutation(jax.random.key(valid), 64)[:valid]].set(1.0)
+        mask = mask.reshape(4, 16)
+        batch = PolicyBatch(obs, jnp.zeros((4, 16), jnp.int32), steps, steps, mask)
+        subset = trpo.fisher_steps(batch)
+        assert subset.mask.shape == (16,)
+        chosen = np.asarray(subset.log_prob)[np.asarray(subset.mask) > 0]
+        kept = np.asarray(steps)[np.asarray(mask) > 0]
+        assert len(chosen) == min(valid, 16) and set(chosen) <= set(kept)
+        assert np.all(np.diff(chosen) > 0)  # in order, no step twice
+        if valid == 10:
+            v = jax.random.normal(jax.random.key(5), (ravel_pytree(params)[0].size,))
+            full = trpo.fisher_vector_product(params, batch)(v)
+            np.testing.assert_allclose(
+                trpo.fisher_vector_product(params, subset)(v), full, rtol=1e-5
+            )
+        else:
+            assert chosen[0] == kept[0] and chosen[-1] >= kept[-3]  # spread over the batch
+
+
 def test_minibatches_share_the_valid_steps_evenly_and_use_each_once():
     steps = jnp.arange(np.prod(SHAPE), dtype=jnp.float32).reshape(SHAPE)
     mask = (jax.random.uniform(jax.random.key(5), SHAPE) < 0.3).astype(jnp.float32)

@@ -1,10 +1,11 @@
-"""The MJX environments (``envs/mjx``) on the CPU, kept tiny.
+"""The MuJoCo environments (``envs/mjx``) on their MJX backend, and MJX against the C engine.
 
 MJX compiles slowly on a CPU, so each environment compiles one batched reset and one batched
 step (``jit(vmap(...))``, batch 2), shared by its tests through a module fixture; every
 physics test then runs a handful of decisions. Tests that need no compiled physics (input
-processes, model building, sizes via ``eval_shape``) run unmarked; those that compile an
-environment are marked slow.
+processes, model building, sizes via ``eval_shape``) run unmarked; those that compile an MJX
+environment are marked slow. ``tests/test_c_physics.py`` checks the C backend against plain
+MuJoCo; the last tests here check that the two backends agree.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import envs
 from envs.mjx import halfcheetah_tiles, physics, walker2d_wind
@@ -47,7 +49,7 @@ def _trees_differ(a, b) -> bool:
 
 
 def _compiled(name: str) -> types.SimpleNamespace:
-    env = envs.make(name)
+    env = envs.make(name, physics="mjx")
     params = env.default_params
     reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None, 0)))
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
@@ -196,18 +198,22 @@ def test_sizes_match_what_reset_and_step_return():
         "arm7dof_tracking": 23,
     }
     for name in MJX_ENVS:
-        env = envs.make(name)
-        p = env.default_params
-        assert not env.discrete and env.episode_length(p) == 1000
-        z = env.sample_inputs(jax.random.key(0), p)
-        obs, state = jax.eval_shape(env.reset, jax.random.key(0), p, z)
-        action = jnp.zeros(env.action_size(p))
-        out = jax.eval_shape(env.step, jax.random.key(0), state, action, p)
-        assert obs.shape == out[0].shape == (env.observation_size(p),) == (expected_obs[name],)
-        assert obs.dtype == out[0].dtype == jnp.float32
-        assert out[2].shape == out[3].shape == ()
-        assert out[2].dtype == jnp.float32 and out[3].dtype == jnp.bool_
-        assert state.data.ctrl.shape == (env.action_size(p),)
+        for backend in ("c", "mjx"):
+            env = envs.make(name, physics=backend)
+            p = env.default_params
+            assert not env.discrete and env.episode_length(p) == 1000
+            z = env.sample_inputs(jax.random.key(0), p)
+            obs, state = jax.eval_shape(env.reset, jax.random.key(0), p, z)
+            action = jnp.zeros(env.action_size(p))
+            out = jax.eval_shape(env.step, jax.random.key(0), state, action, p)
+            size = (env.observation_size(p),)
+            assert obs.shape == out[0].shape == size == (expected_obs[name],)
+            assert obs.dtype == out[0].dtype == jnp.float32
+            assert out[2].shape == out[3].shape == ()
+            assert out[2].dtype == jnp.float32 and out[3].dtype == jnp.bool_
+            assert jax.tree.structure(out[1]) == jax.tree.structure(state)
+            if backend == "mjx":
+                assert state.data.ctrl.shape == (env.action_size(p),)
 
 
 def test_cheetah_keeps_the_standard_masses_and_floats_its_tiles():
@@ -311,7 +317,7 @@ def test_walker_falls_times_out_and_stays_done(walker):
 
 @pytest.mark.slow
 def test_pomdp_walker_hides_the_wind(walker):
-    pomdp = envs.make("walker2d_wind_pomdp")
+    pomdp = envs.make("walker2d_wind_pomdp", physics="mjx")
     z = walker.inputs(0, 1)
     obs_mdp, _ = walker.reset(_keys(1, 2), walker.params, z)
     obs, _ = jax.jit(jax.vmap(pomdp.reset, in_axes=(0, None, 0)))(
@@ -325,7 +331,7 @@ def test_pomdp_walker_hides_the_wind(walker):
 def test_cheetah_damping_enters_the_model_per_rollout(cheetah):
     env, p = cheetah.env, cheetah.params
     z = cheetah.inputs(0, 1)
-    models = jax.vmap(lambda z: env._rollout_model(z, p))(z)
+    models = jax.vmap(lambda z: env._physics._model(env._tile_damping(z, p)))(z)
     np.testing.assert_array_equal(models.dof_damping[:, env._tile_dofs], z.damping)
 
     same = cheetah.run(cheetah.inputs(0, 0), _keys(1, 1), num_steps=8)
@@ -426,3 +432,106 @@ def test_arm_follows_mujoco_under_random_actions(arm):
             np.testing.assert_allclose(data.qvel[row], d.qvel, rtol=1e-5, atol=1e-4)
             np.testing.assert_allclose(data.site_xpos[row], d.site_xpos, atol=1e-5)
     assert limited > 0  # the comparison covers the constraint solver, not free motion alone
+
+
+# --- the two backends against each other ------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, exact_share",
+    [("walker2d_wind", 1.0), ("halfcheetah_tiles", 0.9), ("arm7dof_tracking", 1.0)],
+)
+def test_mjx_in_float64_takes_each_control_step_as_the_c_engine(name, exact_share):
+    """In float64, one control step of MJX from a state of a C-engine rollout (its positions,
+    velocities and warm start) lands where the C engine did, to 1e-9: the same model, and the
+    same wind force, tile dampings and target, reach both engines the same way. (In float32,
+    MJX's own precision is what differs; the next test.)
+
+    The exception is the cheetah's feet on the tiles: MJX's capsule-box collision places a
+    contact point differently from MuJoCo's in some configurations (seen: a penetration of
+    0.82 mm where MuJoCo has 0.89 mm, in one physics step of 60 control steps), which moves
+    the velocities by up to 0.1 in that step. Each control step here starts from the C state,
+    so such a step does not carry over."""
+    c_env = envs.make(name, physics="c")
+    p = c_env.default_params
+    keys = jax.random.split(jax.random.key(0), 3)
+    z = jax.vmap(c_env.sample_inputs, in_axes=(0, None))(keys, p)
+    _, state = jax.jit(jax.vmap(c_env.reset, in_axes=(0, None, 0)))(keys, p, z)
+    step = jax.jit(jax.vmap(c_env.step, in_axes=(0, 0, 0, None)))
+    nq, nv = c_env._mj_model.nq, c_env._mj_model.nv
+    nstate = mujoco.mj_stateSize(c_env._mj_model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    with jax.enable_x64(True):
+        mjcf, frames, damped = c_env.build_model(p)
+        sim = physics.MJXPhysics(mjcf, frames, damped)
+
+        @jax.jit
+        @jax.vmap
+        def mjx_step(qpos, qvel, warmstart, action, state):
+            """The MJX twin of ``c_env.step``'s physics from the same state."""
+            data = mjx.make_data(sim.model).replace(qpos=qpos, qvel=qvel)
+            kwargs = {}
+            if name == "walker2d_wind":
+                force = c_env._wind_force(state, p)
+                kwargs["xfrc_applied"] = jnp.zeros((sim.mj_model.nbody, 6)).at[1, 0].set(force)
+            if name == "halfcheetah_tiles":
+                kwargs["dof_damping"] = c_env._tile_damping(state.inputs, p)
+            if name == "arm7dof_tracking":
+                kwargs["mocap_pos"] = c_env._target(state, p)[None]
+            data = mjx.forward(sim._model(kwargs.get("dof_damping")), data)
+            data = data.replace(qacc_warmstart=warmstart)
+            data = sim.step(data, action, p.frame_skip, **kwargs)
+            return jnp.concatenate([data.qpos, data.qvel]), sim.frames(data)
+
+        rng = np.random.default_rng(0)
+        errors, frame_errors = [], []
+        for _ in range(30):
+            raw = np.asarray(state.data.raw).view(np.float64)
+            qpos, qvel = raw[:, 1 : 1 + nq], raw[:, 1 + nq : 1 + nq + nv]
+            action = rng.uniform(-1, 1, (3, c_env.action_size(p))).astype(np.float32)
+            want, want_frames = mjx_step(qpos, qvel, raw[:, nstate:], action.astype(float), state)
+            going = ~np.asarray(state.done)  # a fallen walker is not stepped any more
+            state = step(keys, state, jnp.asarray(action), p)[1]
+            got = np.asarray(state.data.raw).view(np.float64)[:, 1 : 1 + nq + nv]
+            errors += np.max(np.abs(np.asarray(want) - got), axis=1)[going].tolist()
+            frame_error = np.abs(np.asarray(want_frames) - np.asarray(state.data.frames))
+            frame_errors += np.max(frame_error, axis=(1, 2))[going].tolist()
+    errors, frame_errors = np.asarray(errors), np.asarray(frame_errors)
+    assert len(errors) >= 30
+    exact = errors < 1e-9
+    assert exact.mean() >= exact_share, np.sort(errors)[-5:]
+    assert np.all(frame_errors[exact] < 1e-6)  # the C frames are float32
+    assert np.all(errors < 0.2), errors.max()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, steps, tolerance",
+    [("walker2d_wind", 12, 1e-3), ("halfcheetah_tiles", 5, 1e-3), ("arm7dof_tracking", 40, 1e-3)],
+)
+def test_float32_mjx_and_the_c_engine_agree_until_contacts_amplify_rounding(name, steps, tolerance):
+    """The same keys, inputs and actions on both backends, as a user runs them (MJX in
+    float32): observations, rewards and done agree within ``tolerance`` for ``steps`` control
+    steps. Measured (2026-12-17): the walker's observations within 6e-5 until every walker has
+    fallen (12 to 18 steps), the arm's within 2e-4 for 40 steps; the cheetah's within 4e-4 for
+    6 steps, after which its landings on the tiles amplify float32 rounding (2.6e-2 after 8)."""
+    runs = {}
+    for backend in ("c", "mjx"):
+        env = envs.make(name, physics=backend)
+        p = env.default_params
+        keys = jax.random.split(jax.random.key(0), 4)
+        z = jax.vmap(env.sample_inputs, in_axes=(0, None))(keys, p)
+        obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None, 0)))(keys, p, z)
+        step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+        shape = (steps, 4, env.action_size(p))
+        actions = jax.random.uniform(jax.random.key(3), shape, minval=-1, maxval=1)
+        trace = [(obs, None, None)]
+        for t in range(steps):
+            obs, state, reward, done, _ = step(keys, state, actions[t], p)
+            trace.append((obs, reward, done))
+        runs[backend] = trace
+    for (obs_c, r_c, d_c), (obs_m, r_m, d_m) in zip(runs["c"], runs["mjx"], strict=True):
+        np.testing.assert_allclose(obs_c, obs_m, atol=tolerance, rtol=tolerance)
+        if r_c is not None:
+            np.testing.assert_allclose(r_c, r_m, atol=tolerance, rtol=tolerance)
+            np.testing.assert_array_equal(d_c, d_m)

@@ -1,4 +1,4 @@
-"""A 7-DoF arm tracking a randomly moving target (paper section 6.1, appendix K), in MJX.
+"""A 7-DoF arm tracking a randomly moving target (paper section 6.1, appendix K), in MuJoCo.
 
 The arm is the one of Brax's bundled ``pusher.xml`` (the PR2-like 7-DoF arm of Gym's Pusher:
 shoulder pan, shoulder lift, upper-arm roll, elbow flex, forearm roll, wrist flex, wrist roll;
@@ -44,12 +44,9 @@ from typing import Any
 import chex
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
-from envs.base import InputDrivenEnv
 from envs.mjx import physics
 
 
@@ -88,7 +85,7 @@ class Arm7DofTrackingParams:
 @struct.dataclass
 class Arm7DofTrackingState:
     inputs: Inputs
-    data: mjx.Data
+    data: Any  # the physics backend's state (an mjx.Data, or envs.mjx.c_physics.CState)
     t: jax.Array  # i32: index of the decision at hand
     done: jax.Array  # bool
 
@@ -114,7 +111,7 @@ def arm_mjcf() -> ET.Element:
     return root
 
 
-class Arm7DofTracking(InputDrivenEnv):
+class Arm7DofTracking(physics.MuJoCoEnv):
     """``arm7dof_tracking``; see the module docstring."""
 
     discrete = False
@@ -124,10 +121,8 @@ class Arm7DofTracking(InputDrivenEnv):
         "is better)"
     )
 
-    def __init__(self, **overrides: Any):
-        super().__init__(**overrides)
-        self._mj_model, self._model = physics.load_model(arm_mjcf())
-        self._hand = mujoco.mj_name2id(self._mj_model, mujoco.mjtObj.mjOBJ_SITE, "hand")
+    def build_model(self, params: Arm7DofTrackingParams):
+        return arm_mjcf(), [("site", "hand")], []
 
     def make_params(
         self,
@@ -196,10 +191,8 @@ class Arm7DofTracking(InputDrivenEnv):
         qpos = jnp.asarray(self._mj_model.qpos0, jnp.float32)
         qpos = qpos + jax.random.uniform(key, (nq,), minval=-noise, maxval=noise)
         qpos = jnp.clip(qpos, self._mj_model.jnt_range[:, 0], self._mj_model.jnt_range[:, 1])
-        data = mjx.make_data(self._model).replace(
-            qpos=qpos, mocap_pos=inputs.target[:1].astype(jnp.float32)
-        )
-        data = mjx.forward(self._model, data)
+        qvel = jnp.zeros(self._mj_model.nv, jnp.float32)
+        data = self._physics.init(qpos, qvel, mocap_pos=inputs.target[:1].astype(jnp.float32))
         state = Arm7DofTrackingState(inputs, data, jnp.int32(0), jnp.bool_(False))
         return self._observation(state, params), state
 
@@ -211,9 +204,10 @@ class Arm7DofTracking(InputDrivenEnv):
         params: Arm7DofTrackingParams,
     ) -> tuple[jax.Array, Arm7DofTrackingState, jax.Array, jax.Array, dict[str, jax.Array]]:
         target = self._target(state, params)
-        data = state.data.replace(mocap_pos=target[None])
-        data = physics.simulate(self._model, data, action, params.frame_skip)
-        hand = data.site_xpos[self._hand]
+        data = self._physics.step(
+            state.data, action, params.frame_skip, mocap_pos=target[None], active=~state.done
+        )
+        hand = self._physics.frames(data)[0]
         distance = jnp.linalg.norm(target - hand)
         ctrl_cost = params.ctrl_cost_weight * jnp.sum(jnp.square(action))
         reward = -jnp.square(distance) - ctrl_cost
@@ -235,11 +229,10 @@ class Arm7DofTracking(InputDrivenEnv):
         return state.inputs.target[jnp.minimum(state.t, params.episode_length - 1)]
 
     def _observation(self, state: Arm7DofTrackingState, params: Arm7DofTrackingParams) -> jax.Array:
-        data = state.data
-        hand, target = data.site_xpos[self._hand], self._target(state, params)
-        return jnp.concatenate([data.qpos, data.qvel, hand, target, target - hand]).astype(
-            jnp.float32
-        )
+        sim = self._physics
+        hand, target = sim.frames(state.data)[0], self._target(state, params)
+        parts = [sim.qpos(state.data), sim.qvel(state.data), hand, target, target - hand]
+        return jnp.concatenate(parts).astype(jnp.float32)
 
     def observation_size(self, params: Arm7DofTrackingParams) -> int:
         return self._mj_model.nq + self._mj_model.nv + 9

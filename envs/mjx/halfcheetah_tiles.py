@@ -19,9 +19,10 @@ on the host when the environment is made:
   either end of the pathway drops onto it and runs on there.
 
 Input process (appendix K): ``damping[i] ~ U[0, 10]`` independently per tile; one input
-sequence is ``Inputs(damping: f32[num_tiles])``. The damping enters the MJX model's parameters
-per rollout (``mjx.Model.replace(dof_damping=...)`` inside ``reset`` and ``step``), so rollouts
-with different dampings batch under one ``vmap`` with one compiled program.
+sequence is ``Inputs(damping: f32[num_tiles])``. The damping enters the model's parameters per
+rollout (``Physics.step(dof_damping=...)`` inside ``reset`` and ``step``: ``mjx.Model.replace``
+under MJX, each host thread's own model copy under the C engine), so rollouts with different
+dampings batch under one ``vmap`` with one compiled program.
 
 Observation (17 floats, the standard HalfCheetah one): the cheetah's ``qpos[1:]`` (torso
 height offset, torso angle, six joint angles) and its nine joint velocities. Nothing about the
@@ -45,7 +46,8 @@ the 250 pairs by the distance of their bounding spheres and runs the narrow phas
 closest only. A geom over the pathway overlaps the bounding spheres of at most two or three
 tiles, so the ten pairs include every touching pair (checked against MuJoCo's own collision
 detection in ``tests/test_mjx_envs.py``) and the contact count stays near the standard
-HalfCheetah's.
+HalfCheetah's. The C engine (``physics="c"``) ignores that numeric and checks every pair with
+its own broad phase, so both backends find the same contacts.
 """
 
 from __future__ import annotations
@@ -60,9 +62,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
-from envs.base import InputDrivenEnv
 from envs.mjx import physics
 
 _CHEETAH_NQ = 9  # rootx, rootz, rooty and six hinges: the cheetah's joints come first
@@ -117,7 +117,7 @@ class HalfCheetahTilesParams:
 @struct.dataclass
 class HalfCheetahTilesState:
     inputs: Inputs
-    data: mjx.Data
+    data: Any  # the physics backend's state (an mjx.Data, or envs.mjx.c_physics.CState)
     t: jax.Array  # i32: index of the decision at hand
     done: jax.Array  # bool
 
@@ -170,7 +170,7 @@ def tiles_mjcf(params: HalfCheetahTilesParams) -> ET.Element:
     return root
 
 
-class HalfCheetahTiles(InputDrivenEnv):
+class HalfCheetahTiles(physics.MuJoCoEnv):
     """``halfcheetah_tiles``; see the module docstring."""
 
     discrete = False
@@ -179,15 +179,14 @@ class HalfCheetahTiles(InputDrivenEnv):
         "total reward = forward velocity - control cost, summed over decisions (higher is better)"
     )
 
-    def __init__(self, **overrides: Any):
-        super().__init__(**overrides)
-        self._mj_model, self._model = physics.load_model(tiles_mjcf(self.default_params))
-        self._torso = physics.body_id(self._mj_model, "torso")
-        tile_joints = [
-            mujoco.mj_name2id(self._mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"tile{i}")
-            for i in range(self.default_params.num_tiles)
-        ]
-        self._tile_dofs = np.asarray(self._mj_model.jnt_dofadr[tile_joints])
+    def build_model(self, params: HalfCheetahTilesParams):
+        tiles = [f"tile{i}" for i in range(params.num_tiles)]
+        return tiles_mjcf(params), [("body", "torso")], tiles
+
+    @property
+    def _tile_dofs(self) -> np.ndarray:
+        """The tiles' slide dofs, in tile order."""
+        return self._physics.damped_dofs
 
     def make_params(
         self,
@@ -286,17 +285,14 @@ class HalfCheetahTiles(InputDrivenEnv):
                 f"{params.num_tiles}"
             )
 
-    def _rollout_model(self, inputs: Inputs, params: HalfCheetahTilesParams) -> mjx.Model:
-        """The MJX model with this input sequence's tile dampings."""
+    def _tile_damping(self, inputs: Inputs, params: HalfCheetahTilesParams) -> jax.Array:
+        """The tiles' joint damping (N s/m) under this input sequence, one per tile."""
         if params.num_tiles != len(self._tile_dofs):
             raise ValueError(
                 f"params.num_tiles is {params.num_tiles} but this environment's model has "
                 f"{len(self._tile_dofs)} tiles; the tiles are fixed when the env is made"
             )
-        damping = self._model.dof_damping.at[self._tile_dofs].set(
-            params.damping_scale * inputs.damping
-        )
-        return self._model.replace(dof_damping=damping)
+        return params.damping_scale * inputs.damping
 
     def reset(
         self, key: jax.Array, params: HalfCheetahTilesParams, inputs: Inputs
@@ -310,7 +306,7 @@ class HalfCheetahTiles(InputDrivenEnv):
         )
         qvel = jnp.zeros(self._mj_model.nv, jnp.float32)
         qvel = qvel.at[:_CHEETAH_NQ].set(noise * jax.random.normal(k_vel, (_CHEETAH_NQ,)))
-        data = physics.init_data(self._rollout_model(inputs, params), qpos, qvel)
+        data = self._physics.init(qpos, qvel, dof_damping=self._tile_damping(inputs, params))
         state = HalfCheetahTilesState(inputs, data, jnp.int32(0), jnp.bool_(False))
         return self._observation(state), state
 
@@ -321,18 +317,24 @@ class HalfCheetahTiles(InputDrivenEnv):
         action: jax.Array,
         params: HalfCheetahTilesParams,
     ) -> tuple[jax.Array, HalfCheetahTilesState, jax.Array, jax.Array, dict[str, jax.Array]]:
-        model = self._rollout_model(state.inputs, params)
-        data = physics.simulate(model, state.data, action, params.frame_skip)
+        sim = self._physics
+        data = sim.step(
+            state.data,
+            action,
+            params.frame_skip,
+            dof_damping=self._tile_damping(state.inputs, params),
+            active=~state.done,
+        )
 
         dt = float(self._mj_model.opt.timestep) * params.frame_skip
-        x_velocity = (data.xpos[self._torso, 0] - state.data.xpos[self._torso, 0]) / dt
+        x = sim.frames(data)[0, 0]
+        x_velocity = (x - sim.frames(state.data)[0, 0]) / dt
         forward = params.forward_reward_weight * x_velocity
         ctrl_cost = params.ctrl_cost_weight * jnp.sum(jnp.square(action))
         t = state.t + 1
         done = t >= params.episode_length
         new = HalfCheetahTilesState(state.inputs, data, t, done)
 
-        x = data.xpos[self._torso, 0]
         tile = jnp.floor((x - params.first_tile_x) / params.tile_length).astype(jnp.int32)
         on_path = (tile >= 0) & (tile < params.num_tiles)
         info = {
@@ -352,10 +354,8 @@ class HalfCheetahTiles(InputDrivenEnv):
         return self._observation(new), new, reward, new.done, info
 
     def _observation(self, state: HalfCheetahTilesState) -> jax.Array:
-        data = state.data
-        return jnp.concatenate([data.qpos[1:_CHEETAH_NQ], data.qvel[:_CHEETAH_NQ]]).astype(
-            jnp.float32
-        )
+        qpos, qvel = self._physics.qpos(state.data), self._physics.qvel(state.data)
+        return jnp.concatenate([qpos[1:_CHEETAH_NQ], qvel[:_CHEETAH_NQ]]).astype(jnp.float32)
 
     def observation_size(self, params: HalfCheetahTilesParams) -> int:
         return 2 * _CHEETAH_NQ - 1

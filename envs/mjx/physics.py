@@ -1,25 +1,41 @@
-"""MJX plumbing shared by the MuJoCo environments.
+"""The physics shared by the MuJoCo environments, on either backend.
 
-Models compile once, on the host, when an environment is built (``load_model``); everything
-else here is pure JAX that runs inside ``reset`` and ``step``: the control step with its frame
-skip under ``lax.fori_loop`` (``simulate``), the bounded random walks that the input processes
-are made of (``clipped_random_walk``), and the rule that a step after ``done`` changes nothing
-(``freeze_after_done``).
+Models compile once, on the host, when an environment is built (``load_model``). An
+environment then steps its model through a ``Physics`` (``make_physics``):
+
+- ``"mjx"`` (``MJXPhysics``): MuJoCo's JAX implementation, pure JAX, for accelerators; the
+  state is an ``mjx.Data`` and a control step runs its frame skip under ``lax.fori_loop``
+  (``simulate``).
+- ``"c"`` (``envs.mjx.c_physics.CPhysics``): MuJoCo's own C engine, called from inside the
+  compiled step through one batched host callback, for CPUs.
+- ``"auto"`` (``resolve_physics``): ``"c"`` when JAX's default backend is the CPU, else
+  ``"mjx"``.
+
+Both give the environment the same view of a state (``qpos``, ``qvel`` and the positions of
+the frames it asked for) and take the same inputs (controls, forces applied to bodies, mocap
+positions, per-rollout joint damping), so an environment's observations, rewards and
+termination are one piece of code for both. Also here, pure JAX: the bounded random walks that
+the input processes are made of (``clipped_random_walk``) and the rule that a step after
+``done`` changes nothing (``freeze_after_done``).
 """
 
 from __future__ import annotations
 
+import abc
 import importlib.resources
 import os
 import warnings
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
-from envs.base import PyTree, where_done
+from envs.base import InputDrivenEnv, PyTree, where_done
 
 # XLA's CPU fusion emitters (the default in jaxlib 0.10) turn MJX's kinematics, which chains one
 # rotation per body down the tree, into code whose cost grows about geometrically with the tree's
@@ -103,6 +119,240 @@ def simulate(model: mjx.Model, data: mjx.Data, ctrl: jax.Array, frame_skip: int)
     """
     data = data.replace(ctrl=ctrl)
     return jax.lax.fori_loop(0, frame_skip, lambda _, d: mjx.step(model, d), data)
+
+
+PHYSICS = ("auto", "c", "mjx")
+"""The choices of ``envs.make(name, physics=...)`` for the MuJoCo environments."""
+
+
+def resolve_physics(physics: str) -> str:
+    """``"c"`` or ``"mjx"`` for a requested ``physics``; ``"auto"`` picks ``"c"`` when JAX's
+    default backend is the CPU and ``"mjx"`` otherwise.
+
+    ``"c"`` runs MuJoCo's C engine on the host, so it needs the computation itself on the CPU:
+    asked for with an accelerator as JAX's default backend it is an error (every step would
+    copy the batch's state to the host and back), before anything compiles.
+    """
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {', '.join(map(repr, PHYSICS))}, got {physics!r}")
+    backend = jax.default_backend()
+    if physics == "auto":
+        return "c" if backend == "cpu" else "mjx"
+    if physics == "c" and backend != "cpu":
+        raise ValueError(
+            f"physics='c' steps MuJoCo's C engine on the host CPU, but JAX's default backend is "
+            f"{backend!r}: use physics='mjx' (or 'auto') there, or run on the CPU "
+            f"(JAX_PLATFORMS=cpu)"
+        )
+    return physics
+
+
+def compile_model(mjcf: ET.Element | str) -> mujoco.MjModel:
+    """Compile an MJCF model (an element or its XML text) with MuJoCo, on the host."""
+    if isinstance(mjcf, ET.Element):
+        mjcf = ET.tostring(mjcf, encoding="unicode")
+    return mujoco.MjModel.from_xml_string(mjcf)
+
+
+class Physics(abc.ABC):
+    """One MuJoCo model, stepped by one backend, as the environments see it.
+
+    A physics state (``init`` and ``step`` return one; a pytree of fixed shapes) is what the
+    environment keeps in its own state. The environment reads it through ``qpos``, ``qvel``
+    and ``frames`` only, and drives it with the arguments of ``step``:
+
+    - ``ctrl``: the actuator commands, held for ``frame_skip`` physics steps (MuJoCo clamps
+      them to each actuator's ``ctrlrange``);
+    - ``xfrc_applied``: ``f32[nbody, 6]``, a force and torque on each body (at its centre of
+      mass, world frame), held likewise;
+    - ``mocap_pos``: ``f32[nmocap, 3]``, where the mocap bodies are;
+    - ``dof_damping``: the damping of the dofs of the ``damped_joints`` named at construction
+      (``damped_dofs``), one value each, for this rollout (an input that lives in the model's
+      parameters).
+
+    ``frames`` are the world positions of the bodies and sites named at construction
+    (``("body", "torso")``, ``("site", "hand")``), in that order, ``f32[len(frames), 3]``. After
+    ``step`` they are MuJoCo's ``xpos`` / ``site_xpos`` as the last physics step left them,
+    i.e. computed from the positions before that step's integration, on both backends (both
+    compute kinematics in the forward pass that precedes integrating). After ``init`` they match
+    the initial positions.
+    """
+
+    backend: ClassVar[str]
+
+    def __init__(
+        self,
+        mjcf: ET.Element,
+        frames: Sequence[tuple[str, str]] = (),
+        damped_joints: Sequence[str] = (),
+    ):
+        self.mj_model = mj_model = compile_model(mjcf)
+        self.frames_spec = tuple(frames)
+        self.frame_ids = tuple(_frame_id(mj_model, kind, name) for kind, name in self.frames_spec)
+        self.damped_dofs = np.asarray(
+            [mj_model.jnt_dofadr[_joint_id(mj_model, name)] for name in damped_joints],
+            dtype=np.int64,
+        )
+
+    @abc.abstractmethod
+    def init(
+        self,
+        qpos: jax.Array,
+        qvel: jax.Array,
+        *,
+        mocap_pos: jax.Array | None = None,
+        dof_damping: jax.Array | None = None,
+    ) -> PyTree:
+        """The state at ``(qpos, qvel)``, at rest otherwise, with its derived quantities."""
+
+    @abc.abstractmethod
+    def step(
+        self,
+        state: PyTree,
+        ctrl: jax.Array,
+        frame_skip: int,
+        *,
+        xfrc_applied: jax.Array | None = None,
+        mocap_pos: jax.Array | None = None,
+        dof_damping: jax.Array | None = None,
+        active: jax.Array | None = None,
+    ) -> PyTree:
+        """One control step of ``frame_skip`` physics steps.
+
+        ``active`` (bool) may be ``False`` for a rollout whose episode has ended: its result is
+        then unspecified (the environment keeps the old state, ``freeze_after_done``), and the
+        C backend skips its physics.
+        """
+
+    @abc.abstractmethod
+    def qpos(self, state: PyTree) -> jax.Array: ...
+
+    @abc.abstractmethod
+    def qvel(self, state: PyTree) -> jax.Array: ...
+
+    @abc.abstractmethod
+    def frames(self, state: PyTree) -> jax.Array: ...
+
+
+def _joint_id(mj_model: mujoco.MjModel, name: str) -> int:
+    i = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    if i < 0:
+        raise ValueError(f"model has no joint named {name!r}")
+    one_dof = (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE))
+    if int(mj_model.jnt_type[i]) not in one_dof:
+        raise ValueError(f"joint {name!r} has several dofs; damp slide or hinge joints")
+    return int(i)
+
+
+def _frame_id(mj_model: mujoco.MjModel, kind: str, name: str) -> int:
+    kinds = {"body": mujoco.mjtObj.mjOBJ_BODY, "site": mujoco.mjtObj.mjOBJ_SITE}
+    if kind not in kinds:
+        raise ValueError(f"a frame is ('body' or 'site', name), got kind {kind!r}")
+    i = mujoco.mj_name2id(mj_model, kinds[kind], name)
+    if i < 0:
+        raise ValueError(f"model has no {kind} named {name!r}")
+    return int(i)
+
+
+class MJXPhysics(Physics):
+    """MuJoCo's JAX implementation (``mujoco.mjx``); the state is an ``mjx.Data``."""
+
+    backend = "mjx"
+
+    def __init__(self, mjcf, frames=(), damped_joints=()):
+        super().__init__(mjcf, frames, damped_joints)
+        self.model = mjx.put_model(self.mj_model, impl="jax")
+
+    def _model(self, dof_damping: jax.Array | None) -> mjx.Model:
+        if dof_damping is None:
+            return self.model
+        damping = self.model.dof_damping.at[self.damped_dofs].set(dof_damping)
+        return self.model.replace(dof_damping=damping)
+
+    def init(self, qpos, qvel, *, mocap_pos=None, dof_damping=None) -> mjx.Data:
+        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel)
+        if mocap_pos is not None:
+            data = data.replace(mocap_pos=mocap_pos)
+        return mjx.forward(self._model(dof_damping), data)
+
+    def step(
+        self,
+        state,
+        ctrl,
+        frame_skip,
+        *,
+        xfrc_applied=None,
+        mocap_pos=None,
+        dof_damping=None,
+        active=None,
+    ) -> mjx.Data:
+        data = state
+        if xfrc_applied is not None:
+            data = data.replace(xfrc_applied=xfrc_applied)
+        if mocap_pos is not None:
+            data = data.replace(mocap_pos=mocap_pos)
+        return simulate(self._model(dof_damping), data, ctrl, frame_skip)
+
+    def qpos(self, state: mjx.Data) -> jax.Array:
+        return state.qpos
+
+    def qvel(self, state: mjx.Data) -> jax.Array:
+        return state.qvel
+
+    def frames(self, state: mjx.Data) -> jax.Array:
+        rows = [
+            (state.xpos if kind == "body" else state.site_xpos)[i]
+            for (kind, _), i in zip(self.frames_spec, self.frame_ids, strict=True)
+        ]
+        return jnp.stack(rows) if rows else jnp.zeros((0, 3), jnp.float32)
+
+
+def make_physics(
+    backend: str,
+    mjcf: ET.Element,
+    frames: Sequence[tuple[str, str]] = (),
+    damped_joints: Sequence[str] = (),
+    threads: int | None = None,
+) -> Physics:
+    """The ``Physics`` of ``backend`` (``"c"`` or ``"mjx"``, see ``resolve_physics``) for an
+    MJCF model; ``threads`` steps the batch of ``"c"`` on that many host threads (default: the
+    CPUs this process may use; ``"mjx"`` has none and ignores it)."""
+    if backend == "mjx":
+        return MJXPhysics(mjcf, frames, damped_joints)
+    if backend == "c":
+        from envs.mjx.c_physics import CPhysics
+
+        return CPhysics(mjcf, frames, damped_joints, threads=threads)
+    raise ValueError(f"backend must be 'c' or 'mjx', got {backend!r}")
+
+
+class MuJoCoEnv(InputDrivenEnv):
+    """An environment whose dynamics are a MuJoCo model, stepped by either backend.
+
+    ``physics`` (``"auto"``, ``"c"`` or ``"mjx"``; ``resolve_physics``) and ``physics_threads``
+    (``"c"``: host threads, default the CPUs) choose the backend when the environment is built;
+    ``env.physics`` says which one it got. Subclasses build their model in ``build_model``
+    (after their parameters exist) and step it through ``self._physics`` alone.
+    """
+
+    physics_choices: ClassVar[tuple[str, ...]] = PHYSICS
+
+    def __init__(self, physics: str = "auto", physics_threads: int | None = None, **overrides):
+        super().__init__(**overrides)
+        self.physics = resolve_physics(physics)
+        mjcf, frames, damped_joints = self.build_model(self.default_params)
+        self._physics = make_physics(self.physics, mjcf, frames, damped_joints, physics_threads)
+        self._mj_model = self._physics.mj_model  # compiled once, the same for both backends
+
+    @abc.abstractmethod
+    def build_model(
+        self, params: PyTree
+    ) -> tuple[ET.Element, Sequence[tuple[str, str]], Sequence[str]]:
+        """The MJCF model, the frames the environment reads (``Physics.frames``) and the joints
+        whose damping is an input (``Physics.step``'s ``dof_damping``)."""
+
+    def __repr__(self) -> str:
+        return f"envs.make({self.name!r}, physics={self.physics!r})"
 
 
 def clipped_random_walk(

@@ -1,4 +1,4 @@
-"""Walker2d in random wind (paper section 6.1 and appendix K), simulated with MJX.
+"""Walker2d in random wind (paper section 6.1 and appendix K), simulated with MuJoCo.
 
 The model is Brax's bundled ``walker2d.xml`` (planar, 6 hinge motors with gear 100, timestep
 0.002 s), stepped ``frame_skip = 4`` physics steps per decision, so one decision lasts 0.008 s.
@@ -10,7 +10,7 @@ replays ``wind[t]``, so the same sequence blows the same way in every rollout.
 
 How the wind acts. During decision ``t`` a horizontal force ``wind_force_scale * wind[t]``
 newtons (default scale 1, so the force in N equals the wind value) pushes the torso along +x
-at its centre of mass, through ``mjx.Data.xfrc_applied``, held for the whole control step.
+at its centre of mass, through MuJoCo's ``xfrc_applied``, held for the whole control step.
 Positive wind pushes the walker forward, negative wind holds it back. (The walker weighs about
 24 kg, so the bounded wind accelerates it by at most about 0.4 m/s^2 horizontally.)
 
@@ -36,10 +36,14 @@ healthy bonus is paid on that last step too, as in Gym and Brax), or after ``epi
 
 Reset: ``qpos`` and ``qvel`` get uniform noise in ``±reset_noise_scale`` (5e-3), drawn from the
 ``reset`` key; the wind comes only from the input sequence.
+
+Physics: ``envs.make("walker2d_wind", physics="c" | "mjx" | "auto")``, MuJoCo's C engine or
+MJX (``envs.mjx.physics``); the state's ``data`` is that backend's state.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -48,9 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
-from envs.base import InputDrivenEnv
 from envs.mjx import physics
 
 
@@ -95,12 +97,12 @@ class Walker2dWindParams:
 @struct.dataclass
 class Walker2dWindState:
     inputs: Inputs
-    data: mjx.Data
+    data: Any  # the physics backend's state (an mjx.Data, or envs.mjx.c_physics.CState)
     t: jax.Array  # i32: index of the decision at hand
     done: jax.Array  # bool
 
 
-class Walker2dWind(InputDrivenEnv):
+class Walker2dWind(physics.MuJoCoEnv):
     """``walker2d_wind`` (MDP) and ``walker2d_wind_pomdp``; see the module docstring."""
 
     discrete = False
@@ -111,10 +113,12 @@ class Walker2dWind(InputDrivenEnv):
     )
     may_end_early = True  # the walker falls
 
-    def __init__(self, **overrides: Any):
-        super().__init__(**overrides)
-        self._mj_model, self._model = physics.load_model(physics.brax_asset("walker2d.xml"))
-        self._torso = physics.body_id(self._mj_model, "torso")
+    def build_model(self, params: Walker2dWindParams):
+        return physics.brax_asset("walker2d.xml"), [("body", "torso")], []
+
+    @functools.cached_property
+    def _torso(self) -> int:
+        return physics.body_id(self._mj_model, "torso")
 
     def make_params(
         self,
@@ -207,7 +211,7 @@ class Walker2dWind(InputDrivenEnv):
         qpos = jnp.asarray(self._mj_model.qpos0, jnp.float32)
         qpos = qpos + jax.random.uniform(k_pos, (nq,), minval=-noise, maxval=noise)
         qvel = jax.random.uniform(k_vel, (nv,), minval=-noise, maxval=noise)
-        data = physics.init_data(self._model, qpos, qvel)
+        data = self._physics.init(qpos, qvel)
         state = Walker2dWindState(inputs, data, jnp.int32(0), jnp.bool_(False))
         return self._observation(state, params), state
 
@@ -219,17 +223,20 @@ class Walker2dWind(InputDrivenEnv):
         params: Walker2dWindParams,
     ) -> tuple[jax.Array, Walker2dWindState, jax.Array, jax.Array, dict[str, jax.Array]]:
         force = self._wind_force(state, params)
-        data0 = state.data
-        data = data0.replace(xfrc_applied=data0.xfrc_applied.at[self._torso, 0].set(force))
-        data = physics.simulate(self._model, data, action, params.frame_skip)
+        xfrc = jnp.zeros((self._mj_model.nbody, 6), jnp.float32).at[self._torso, 0].set(force)
+        sim = self._physics
+        data = sim.step(
+            state.data, action, params.frame_skip, xfrc_applied=xfrc, active=~state.done
+        )
 
         dt = float(self._mj_model.opt.timestep) * params.frame_skip
-        x_velocity = (data.xpos[self._torso, 0] - data0.xpos[self._torso, 0]) / dt
+        torso0, torso = sim.frames(state.data)[0], sim.frames(data)[0]
+        x_velocity = (torso[0] - torso0[0]) / dt
         forward = params.forward_reward_weight * x_velocity
         ctrl_cost = params.ctrl_cost_weight * jnp.sum(jnp.square(action))
         reward = forward + params.healthy_reward - ctrl_cost
 
-        height, angle = data.xpos[self._torso, 2], data.qpos[2]
+        height, angle = torso[2], sim.qpos(data)[2]
         z_lo, z_hi = params.healthy_z_range
         a_lo, a_hi = params.healthy_angle_range
         healthy = (height > z_lo) & (height < z_hi) & (angle > a_lo) & (angle < a_hi)
@@ -238,7 +245,7 @@ class Walker2dWind(InputDrivenEnv):
         new = Walker2dWindState(state.inputs, data, t, ~healthy | out_of_time)
         info = {
             "wind_force": force,
-            "x_position": data.xpos[self._torso, 0],
+            "x_position": torso[0],
             "x_velocity": x_velocity,
             "reward_forward": forward,
             "reward_ctrl": -ctrl_cost,
@@ -254,9 +261,9 @@ class Walker2dWind(InputDrivenEnv):
         return params.wind_force_scale * state.inputs.wind[t]
 
     def _observation(self, state: Walker2dWindState, params: Walker2dWindParams) -> jax.Array:
-        data = state.data
-        position = data.qpos[1:].at[0].set(data.xpos[self._torso, 2])
-        parts = [position, jnp.clip(data.qvel, -10.0, 10.0)]
+        sim = self._physics
+        position = sim.qpos(state.data)[1:].at[0].set(sim.frames(state.data)[0, 2])
+        parts = [position, jnp.clip(sim.qvel(state.data), -10.0, 10.0)]
         if params.observe_wind:
             parts.append(self._wind_force(state, params)[None])
         return jnp.concatenate(parts).astype(jnp.float32)

@@ -12,6 +12,13 @@ s^T F s) * s``; then a backtracking line search takes the first fraction ``ratio
 that improves the surrogate and keeps the KL within ``delta``, and no step if none does.
 Unlike ``trpo_mpi`` (which accepts up to ``1.5 delta``) the bound is ``delta`` itself, as in the
 paper's constraint.
+
+As in ``trpo_mpi``, which computes them on every 5th step of the batch, the Fisher-vector
+products average over a subset of the steps (``fisher_steps``): ``1 / trpo_fisher_every`` of
+the batch's step slots, holding every valid step while no more than that many are valid (a
+walker that falls after 20 of 1000 steps), else that many valid steps evenly spaced over the
+batch. The conjugate gradient, most of an update's cost, then costs that fraction; the gradient
+and the line search use every valid step.
 """
 
 from __future__ import annotations
@@ -65,6 +72,7 @@ class TRPO(Algorithm):
         self.cg_damping = cfg.trpo_cg_damping
         self.backtrack_steps = cfg.trpo_backtrack_steps
         self.backtrack_ratio = cfg.trpo_backtrack_ratio
+        self.fisher_every = cfg.trpo_fisher_every
 
     def init(self, policy_params: Any) -> None:
         return None
@@ -77,6 +85,24 @@ class TRPO(Algorithm):
         ratio = jnp.exp(self.dist.log_prob(out, batch.action) - batch.log_prob)
         surrogate = masked_mean(ratio * batch.advantage, batch.mask)
         return surrogate, masked_mean(self.dist.kl(old_out, out), batch.mask)
+
+    def fisher_steps(self, batch: PolicyBatch) -> PolicyBatch:
+        """The steps the Fisher-vector products average over, ``[ceil(slots / every)]``: the
+        valid steps first, in order (all of them if they fit, else evenly spaced ones), then
+        masked padding."""
+        lead = batch.mask.ndim
+        slots = batch.mask.size
+        size = -(-slots // self.fisher_every)
+        flat = jax.tree.map(lambda x: x.reshape(slots, *x.shape[lead:]), batch)
+        valid = flat.mask > 0
+        count = jnp.sum(valid)
+        # the valid slots in order, then the rest (a stable sort on "not valid")
+        order = jnp.argsort(~valid, stable=True)
+        position = jnp.arange(size)
+        spaced = jnp.floor(position * (count / size)).astype(jnp.int32)
+        index = order[jnp.where(count > size, spaced, position)]
+        subset = jax.tree.map(lambda x: x[index], flat)
+        return subset._replace(mask=jnp.where(position < count, subset.mask, 0.0))
 
     def fisher_vector_product(
         self, policy_params: Any, batch: PolicyBatch
@@ -95,7 +121,7 @@ class TRPO(Algorithm):
         losses = lambda f: self.surrogate_and_kl(unravel(f), old_out, batch)
         surrogate_old, grad = jax.value_and_grad(lambda f: losses(f)[0])(flat)
 
-        fvp = self.fisher_vector_product(policy_params, batch)
+        fvp = self.fisher_vector_product(policy_params, self.fisher_steps(batch))
         direction = conjugate_gradient(fvp, grad, self.cg_iterations)
         shs = direction @ fvp(direction)
         # s = 0 (a zero gradient) gives shs = 0: a zero step, which the line search rejects.
