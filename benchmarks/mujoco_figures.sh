@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# Figure 4 (TRPO) or figure 7 (PPO) on one GPU: state, group, multi and meta as four train.py
-# processes side by side (reproduce_paper_scale.py), 3 seeds each in one program, with the
-# paper's settings (appendix K: gamma 0.99, lambda 1, 128-64 ReLU policy and value networks,
-# value lr 1e-3, KL bound 0.01; PPO as in OpenAI baselines: clip 0.2, Adam 3e-4, 10 epochs of
-# 32 minibatches; advantages standardized, no entropy bonus), tested every 20 iterations on
-# 100 unseen input sequences. Stops after SECONDS; running it again resumes from the runs'
-# last checkpoints. The summary compares the baselines at the last test all of them reached.
+# Figure 4 (TRPO) or figure 8 (PPO) on one machine: state, group, multi and meta as four
+# train.py processes side by side (reproduce_paper_scale.py), 3 seeds each in one program,
+# with the paper's settings (appendix K: gamma 0.99, lambda 1, 128-64 ReLU policy and value
+# networks, value lr 1e-3, KL bound 0.01; PPO as in OpenAI baselines: clip 0.2, Adam 3e-4,
+# 10 epochs of 32 minibatches; advantages standardized, no entropy bonus), tested every 20
+# iterations on 100 unseen input sequences. Stops after SECONDS; running it again resumes from
+# the runs' last checkpoints. The summary compares the baselines at the last test all of them
+# reached. The physics backend is train.py's default (auto): MuJoCo's C engine on a CPU, MJX
+# on a GPU.
 #
 #     bash benchmarks/mujoco_figures.sh trpo 480                  # figure 4, walker2d_wind
 #     ENV=halfcheetah_tiles bash benchmarks/mujoco_figures.sh ppo 480 runs/mujoco
+#     BASELINES="state meta" ENV=walker2d_wind_pomdp bash benchmarks/mujoco_figures.sh trpo 600
 #
-# ENV_KWARGS (JSON) and EXTRA (more train.py flags) change the setup, e.g. to try it on a CPU:
+# BASELINES picks the runs; ENV_KWARGS (JSON) and EXTRA (more train.py flags) change the setup,
+# e.g. three runs sharing a 2-core CPU, one C thread each, or a quick try:
+#     BASELINES="state multi meta" EXTRA="--physics-threads 1" \
+#         bash benchmarks/mujoco_figures.sh trpo 10800 runs/cpu
 #     ENV_KWARGS='{"episode_length": 30}' NUM_TEST=4 EVAL_EVERY=2 \
 #         bash benchmarks/mujoco_figures.sh ppo 240 /tmp/mujoco_try
 set -euo pipefail

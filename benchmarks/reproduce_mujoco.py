@@ -1,9 +1,9 @@
-"""Figure 4 (TRPO) and figure 7 (PPO): learning curves per baseline on the MuJoCo environments.
+"""Figure 4 (TRPO) and figure 8 (PPO): learning curves per baseline on the MuJoCo environments.
 
 For one environment (``--env``: ``walker2d_wind``, the figures' left panel, by default;
 ``halfcheetah_tiles`` the middle one, ``arm7dof_tracking`` the right one, ``walker2d_wind_pomdp``
 the POMDP walker of appendix H) and one algorithm (``--algo trpo``: figure 4, ``--algo ppo``:
-figure 7), each baseline (``state``, ``group``, ``multi``, ``meta``) trains ``--seeds`` seeds
+figure 8), each baseline (``state``, ``group``, ``multi``, ``meta``) trains ``--seeds`` seeds
 in one vmapped program (``TrainConfig.num_seeds``). Every ``--eval-every`` iterations each
 seed's policy is tested on the same ``--num-test-inputs`` (100) unseen input sequences, drawn
 from the test stream that training never draws from. Writes ``<out>/mujoco_<algo>_<env>.json``
@@ -54,12 +54,12 @@ from idb_jax.figures import learning_curves
 
 ENVS = ("walker2d_wind", "halfcheetah_tiles", "arm7dof_tracking", "walker2d_wind_pomdp")
 BASELINES = ("state", "group", "multi", "meta")
-FIGURES = {"trpo": "figure 4", "ppo": "figure 7"}
+FIGURES = {"trpo": "figure 4", "ppo": "figure 8"}
 PANELS = {
     "walker2d_wind": "left",
     "halfcheetah_tiles": "middle",
     "arm7dof_tracking": "right",
-    "walker2d_wind_pomdp": "POMDP walker, appendix H",
+    "walker2d_wind_pomdp": "the POMDP walker, appendix H",
 }
 # What decides the numbers of a run; a JSON is extended only by runs that agree on all of these.
 SETTINGS = (
@@ -118,8 +118,13 @@ PRESET_OVERRIDES = {
 }
 
 
+def figure_of(args) -> str:
+    """The paper's figure of this run: the POMDP walker is figure 7 (TRPO there)."""
+    return "figure 7" if args.env == "walker2d_wind_pomdp" else FIGURES[args.algo]
+
+
 def mujoco_config(baseline: str, args) -> TrainConfig:
-    """The env's preset (``idb_jax.presets``: the paper's TRPO, and PPO for figure 7) for one
+    """The env's preset (``idb_jax.presets``: the paper's TRPO, and PPO for figure 8) for one
     baseline, with this script's sizes."""
     env_kwargs = {} if args.episode_length is None else {"episode_length": args.episode_length}
     overrides = {
@@ -311,7 +316,7 @@ def main(argv: list[str] | None = None) -> dict:
     settings = settings_of(args)
     results: dict[str, Any] = {
         "device": jax.devices()[0].device_kind,
-        "figure": f"{FIGURES[args.algo]} ({PANELS[args.env]})",
+        "figure": f"{figure_of(args)} ({PANELS[args.env]})",
         "settings": settings,
         "baselines": load_previous(json_path, settings, args.fresh),
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},

@@ -6,11 +6,14 @@ and advantages, and update the policy and the baseline. The benchmark compiles
 ``lax.scan`` over ``--iterations`` iterations (vmapped over ``--num-seeds`` seeds), runs it once
 to warm up, then times ``--repeats`` runs; env steps counted are the valid steps of all
 rollouts. All baselines run in the same process, one after the other, so their ratios to
-``state`` compare like with like.
+``state`` compare like with like. Every config starts from the env's preset
+(``idb_jax.presets``: for the MuJoCo envs the paper's TRPO and PPO settings).
 
     python benchmarks/train_throughput.py                       # load_balance, all baselines
     python benchmarks/train_throughput.py --baselines state meta --num-seeds 8 --json
     python benchmarks/train_throughput.py --baselines state meta --set meta_step_head=false
+    python benchmarks/train_throughput.py --env walker2d_wind --algo ppo --baselines state meta \
+        --num-seeds 3 --num-inputs 8 --set physics=c
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ if not __package__:  # run by path: the repository root on sys.path
 
 from benchmarks.options import parse_assignments
 from benchmarks.timing import compile_then_time
-from idb_jax import TrainConfig, Trainer
+from idb_jax import TrainConfig, Trainer, from_preset
 from idb_jax.keys import seed_keys
 
 BASELINES = ("state", "group", "multi", "meta", "lstm")
@@ -50,6 +53,7 @@ def measure(cfg: TrainConfig, iterations: int, repeats: int) -> dict:
         "seconds_per_iteration": seconds / iterations,
         "compile_and_first_run_s": timing.compile_s,
         "env_steps_per_iteration": steps / iterations,
+        "physics": getattr(trainer.env, "physics", None),
     }
 
 
@@ -80,8 +84,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     results = {}
     for baseline in args.baselines:
-        cfg = TrainConfig(
-            env=args.env,
+        cfg = from_preset(
+            args.env,
             algo=args.algo,
             baseline=baseline,
             num_seeds=args.num_seeds,
@@ -97,9 +101,11 @@ def main(argv: list[str] | None = None) -> dict:
         r["cost_relative_to_state"] = r["seconds_per_iteration"] / reference
 
     device = jax.devices()[0]
+    physics = next(iter(results.values()))["physics"]
     print(
         f"{args.algo} on {args.env}: {args.num_seeds} seed(s) x {args.num_inputs} inputs x "
         f"{args.rollouts_per_input} rollouts per iteration, device {device.device_kind}"
+        + (f", physics {physics}" if physics else "")
     )
     print(f"  {'baseline':10} {'env steps/s':>14} {'ms/iteration':>13} {'cost vs state':>14}")
     for name, r in results.items():

@@ -14,7 +14,7 @@ Where the values come from (docs/RESULTS.md has the measurements):
   with the entropy bonus starting at 0.01 (see ``TrainConfig.entropy_start``).
 - ``abr``: the recipe of issue 16's diagnosis in docs/RESULTS.md ("ABR").
 - the MuJoCo environments: appendix K for figure 4 (TRPO: gamma 0.99, GAE off, 128-64 ReLU
-  networks, value learning rate 1e-3, KL bound 0.01), and, for ``--algo ppo`` (figure 7), PPO as
+  networks, value learning rate 1e-3, KL bound 0.01), and, for ``--algo ppo`` (figure 8), PPO as
   in OpenAI baselines (clip 0.2, Adam 3e-4, 10 epochs of 32 minibatches); advantages
   standardized per batch and no entropy bonus, as in both of those implementations.
 """
@@ -50,7 +50,7 @@ _MUJOCO = {
 PRESETS: dict[str, Preset] = {
     "load_balance": Preset("10 servers, the paper's A2C (figure 5 left)", {"env": "load_balance"}),
     "load_balance_2": Preset("2 servers, the paper's A2C (figure 2b)", {"env": "load_balance_2"}),
-    "grid_world_1d": Preset("the paper's A2C (figure 2a)", {"env": "grid_world_1d"}),
+    "grid_world_1d": Preset("the paper's A2C (appendix A's example)", {"env": "grid_world_1d"}),
     "abr": Preset(
         "video streaming: A2C, entropy 0.01 -> 0.001 over 1,500 iterations, greedy test",
         {
@@ -62,16 +62,16 @@ PRESETS: dict[str, Preset] = {
         },
     ),
     "walker2d_wind": Preset(
-        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "walker2d_wind", **_MUJOCO}
+        "TRPO as in figure 4 (--algo ppo: figure 8)", {"env": "walker2d_wind", **_MUJOCO}
     ),
     "walker2d_wind_pomdp": Preset(
         "TRPO as in figure 4 (appendix H's POMDP walker)", {"env": "walker2d_wind_pomdp", **_MUJOCO}
     ),
     "halfcheetah_tiles": Preset(
-        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "halfcheetah_tiles", **_MUJOCO}
+        "TRPO as in figure 4 (--algo ppo: figure 8)", {"env": "halfcheetah_tiles", **_MUJOCO}
     ),
     "arm7dof_tracking": Preset(
-        "TRPO as in figure 4 (--algo ppo: figure 7)", {"env": "arm7dof_tracking", **_MUJOCO}
+        "TRPO as in figure 4 (--algo ppo: figure 8)", {"env": "arm7dof_tracking", **_MUJOCO}
     ),
 }
 assert tuple(PRESETS) == PRESETS_NAMES, "config.Preset must list the presets, in this order"

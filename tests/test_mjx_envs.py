@@ -190,7 +190,10 @@ def test_bad_parameters_and_inputs_are_rejected():
 # --- models and sizes (no compiled physics) ----------------------------------------------------
 
 
-def test_sizes_match_what_reset_and_step_return():
+@pytest.mark.parametrize(
+    "backend", ["c", pytest.param("mjx", marks=pytest.mark.slow)]
+)  # tracing MJX's step costs about a minute on a CPU
+def test_sizes_match_what_reset_and_step_return(backend):
     expected_obs = {
         "walker2d_wind": 18,
         "walker2d_wind_pomdp": 17,
@@ -198,22 +201,20 @@ def test_sizes_match_what_reset_and_step_return():
         "arm7dof_tracking": 23,
     }
     for name in MJX_ENVS:
-        for backend in ("c", "mjx"):
-            env = envs.make(name, physics=backend)
-            p = env.default_params
-            assert not env.discrete and env.episode_length(p) == 1000
-            z = env.sample_inputs(jax.random.key(0), p)
-            obs, state = jax.eval_shape(env.reset, jax.random.key(0), p, z)
-            action = jnp.zeros(env.action_size(p))
-            out = jax.eval_shape(env.step, jax.random.key(0), state, action, p)
-            size = (env.observation_size(p),)
-            assert obs.shape == out[0].shape == size == (expected_obs[name],)
-            assert obs.dtype == out[0].dtype == jnp.float32
-            assert out[2].shape == out[3].shape == ()
-            assert out[2].dtype == jnp.float32 and out[3].dtype == jnp.bool_
-            assert jax.tree.structure(out[1]) == jax.tree.structure(state)
-            if backend == "mjx":
-                assert state.data.ctrl.shape == (env.action_size(p),)
+        env = envs.make(name, physics=backend)
+        p = env.default_params
+        assert not env.discrete and env.episode_length(p) == 1000
+        z = env.sample_inputs(jax.random.key(0), p)
+        obs, state = jax.eval_shape(env.reset, jax.random.key(0), p, z)
+        action = jnp.zeros(env.action_size(p))
+        out = jax.eval_shape(env.step, jax.random.key(0), state, action, p)
+        assert obs.shape == out[0].shape == (env.observation_size(p),) == (expected_obs[name],)
+        assert obs.dtype == out[0].dtype == jnp.float32
+        assert out[2].shape == out[3].shape == ()
+        assert out[2].dtype == jnp.float32 and out[3].dtype == jnp.bool_
+        assert jax.tree.structure(out[1]) == jax.tree.structure(state)
+        if backend == "mjx":
+            assert state.data.ctrl.shape == (env.action_size(p),)
 
 
 def test_cheetah_keeps_the_standard_masses_and_floats_its_tiles():

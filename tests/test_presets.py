@@ -36,7 +36,7 @@ def test_the_mujoco_presets_are_the_papers_figure_4_setup():
         )  # fmt: skip
         assert cfg.trpo_max_kl == 0.01 and cfg.value_learning_rate == 1e-3
         assert cfg.entropy_start == cfg.entropy_end == 0.0 and cfg.normalize_advantages
-        ppo = from_preset(name, algo="ppo")  # figure 7
+        ppo = from_preset(name, algo="ppo")  # figure 8
         assert (ppo.learning_rate, ppo.ppo_clip, ppo.ppo_epochs, ppo.ppo_minibatches) == (
             3e-4, 0.2, 10, 32
         )  # fmt: skip
