@@ -89,8 +89,8 @@ class TrainConfig:
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
     physics: Literal["auto", "c", "mjx"] = "auto"
-    """MuJoCo envs: step MuJoCo's C engine (c, CPU only) or MJX (mjx, pure JAX); auto: c when
-    JAX computes on the CPU. config.json records the backend a run got."""
+    """MuJoCo envs: MuJoCo's C engine (c, CPU only), MJX (mjx) or auto (c when JAX computes on
+    the CPU); config.json records the backend a run got."""
     physics_threads: int | None = None
     """MuJoCo envs with physics c: host threads that step the batch (None: the CPUs)."""
     seed: int = 0
