@@ -29,8 +29,9 @@ carried warm start, median 1e-15; ``tests/test_mjx_envs.py`` holds the compariso
 
 What the callback costs: no ``jax.grad`` through the physics (the policy-gradient methods here
 never need it); ``"c"`` only where JAX computes on the CPU (``physics.resolve_physics``); the
-C threads compete with XLA's own for the cores; under several (forced) CPU devices the shards
-call the engine one after another. MuJoCo's C engine resets a simulation that goes unstable
+C threads compete with XLA's own for the cores; with the batch sharded over several (forced)
+CPU devices, XLA gathers it onto one device for the callback (one call for all shards, which the
+C threads then spread over the cores; it warns "Involuntary full rematerialization"). MuJoCo's C engine resets a simulation that goes unstable
 (with a warning) where MJX would carry NaNs.
 """
 
