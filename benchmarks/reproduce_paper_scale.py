@@ -116,6 +116,7 @@ def summarize(args) -> dict:
             out["runs"].setdefault(name, {})[baseline] = {
                 "curve_env_steps": ev["env_steps"].tolist(),
                 "curve_mean": y.mean(0).tolist(),
+                "curve_per_seed": y.tolist(),
                 "iteration": int(ev["iteration"][-1]),
                 "env_steps": float(ev["env_steps"][-1]),
                 "final_mean": float(final.mean()),
@@ -132,6 +133,7 @@ def summarize(args) -> dict:
             at = max(i for i, x in enumerate(record["curve_env_steps"]) if x <= common)
             record["common_env_steps"] = record["curve_env_steps"][at]
             record["mean_at_common_steps"] = record["curve_mean"][at]
+            record["per_seed_at_common_steps"] = [seed[at] for seed in record["curve_per_seed"]]
         state = results.get("state")
         for record in results.values():
             if state:  # relative to |state|, so a gain is positive for costs and rewards alike
@@ -141,6 +143,15 @@ def summarize(args) -> dict:
                 record["gain_over_state_at_common_steps"] = (
                     record["mean_at_common_steps"] - ref
                 ) / abs(ref)
+                # paired by seed (the same seed draws the same initial policy and inputs)
+                pairs = zip(
+                    record["per_seed_at_common_steps"],
+                    state["per_seed_at_common_steps"],
+                    strict=True,
+                )
+                record["gain_over_state_per_seed_at_common_steps"] = [
+                    (x - ref_seed) / abs(ref_seed) for x, ref_seed in pairs
+                ]
         tag = name.replace(", ", "_").replace("=", "")
         learning_curves(
             curves[name],
@@ -170,6 +181,11 @@ def table(summary: dict) -> str:
         for baseline, r in sorted(results.items(), key=lambda kv: -kv[1]["mean_at_common_steps"]):
             gain = r.get("gain_over_state_at_common_steps")
             gain = "" if gain is None else f"{100 * gain:+6.1f} % vs state"
+            if baseline != "state" and "gain_over_state_per_seed_at_common_steps" in r:
+                seeds = ", ".join(
+                    f"{100 * g:+.0f} %" for g in r["gain_over_state_per_seed_at_common_steps"]
+                )
+                gain += f" (per seed: {seeds})"
             lines.append(f"  {baseline:6s} {r['mean_at_common_steps']:14.1f}  {gain}")
     lines += [f"  {k:36s} {v:14.1f}" for k, v in summary["heuristics"].items()]
     return "\n".join(lines)
