@@ -19,6 +19,7 @@ import pytest
 import envs
 from envs.mjx import c_physics, physics
 from idb_jax import TrainConfig, Trainer, train
+from tests.conftest import tiny_config
 from tests.reference import mujoco_envs as ref
 
 # (env name, make overrides): the walker also with its health check off, so that it lies on
@@ -191,24 +192,14 @@ def test_training_on_the_c_engine_compiles_once_and_repeats_exactly(tmp_path):
     """A whole run (PPO and the meta baseline, 2 seeds, early exit) on the C engine: its
     training chunk traces once, a second run with the same seed gives the same metrics and
     test returns, and config.json records the backend that "auto" chose."""
-    cfg = TrainConfig(
+    cfg = tiny_config(
         preset="walker2d_wind",
-        env="walker2d_wind",
         env_kwargs={"episode_length": 24},
         algo="ppo",
         ppo_epochs=2,
         ppo_minibatches=2,
         baseline="meta",
-        hidden_sizes=(16, 16),
-        gamma=0.99,
-        normalize_advantages=True,
-        entropy_start=0.0,
-        entropy_end=0.0,
         num_seeds=2,
-        num_inputs=2,
-        rollouts_per_input=2,
-        num_iterations=4,
-        eval_every=2,
         num_test_inputs=3,
     )
     trainer = Trainer(cfg)
