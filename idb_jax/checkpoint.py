@@ -19,6 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from idb_jax.ops import first_nonfinite
+from idb_jax.ops import is_prng_key as _is_key
+
 
 class CheckpointMismatch(ValueError):
     """The checkpoint on disk was written by a run with other shapes (another config)."""
@@ -27,22 +30,6 @@ class CheckpointMismatch(ValueError):
 class NonFiniteCheckpoint(ValueError):
     """A state to checkpoint, or a checkpoint on disk, holds NaN or inf: it is no state to
     resume from, so it is never written, and never restored."""
-
-
-def first_nonfinite(tree: Any) -> str | None:
-    """The path of the first floating-point leaf of ``tree`` holding NaN or inf (None: all
-    finite); checked on the host."""
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        if _is_key(leaf):
-            continue
-        value = np.asarray(leaf)
-        if np.issubdtype(value.dtype, np.inexact) and not np.all(np.isfinite(value)):
-            return jax.tree_util.keystr(path).lstrip(".") or "the value"
-    return None
-
-
-def _is_key(x: Any) -> bool:
-    return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def _flatten_state(state: Any) -> dict[str, np.ndarray]:

@@ -22,6 +22,7 @@ import numpy as np
 from envs import heuristics as env_heuristics
 from idb_jax.config import TrainConfig
 from idb_jax.keys import test_key
+from idb_jax.ops import first_nonfinite
 from idb_jax.rollout import RolloutPolicy, Trajectory, episode_returns, rollout_batch
 from idb_jax.trainer import Trainer
 
@@ -95,14 +96,23 @@ def evaluate(
     ``cfg.env_kwargs``), e.g. ``{"test_trace_dir": "traces/fcc"}`` to test an ``abr`` policy
     on another trace set.
     Returns ``{"policy": {"mean": ..., "std": ..., "returns": [...]}, heuristic: {...}}``, a
-    dict that prints as a table (``Scores``).
+    dict that prints as a table (``Scores``). Parameters holding NaN or inf are refused with a
+    ``ValueError`` naming the first such array, before any rollout.
     """
+    policy_params, obs_stats = params
+    for part, tree in (("policy_params", policy_params), ("obs_stats", obs_stats)):
+        bad = first_nonfinite(tree, part)
+        if bad is not None:
+            raise ValueError(
+                f"evaluate: params ({part}) hold NaN or inf at {bad}: a policy with "
+                f"non-finite parameters has no meaningful score (it diverged, or was saved "
+                f"broken); evaluate the parameters of a checkpoint from before it diverged"
+            )
     cfg = cfg if num_inputs is None else cfg.replace(num_test_inputs=num_inputs)
     if env_kwargs:
         cfg = cfg.replace(env_kwargs={**cfg.env_kwargs, **env_kwargs})
     trainer = Trainer(cfg)
     test_inputs = trainer.test_inputs()
-    policy_params, obs_stats = params
     run = jax.jit(
         lambda p, s, z: policy_test_returns(trainer, trainer.policy(p, s, cfg.eval_mode), z)
     )

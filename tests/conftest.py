@@ -2,6 +2,7 @@
 persistent compilation cache for the whole session: many tests build the same tiny programs (in
 separate Trainers, xdist workers and subprocesses), and each is compiled once per session."""
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -22,6 +23,22 @@ import pytest  # noqa: E402
 
 import envs.mjx.physics  # noqa: E402, F401
 from idb_jax import TrainConfig  # noqa: E402
+
+COMPILES = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, _secs, **kw: (
+        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+@contextlib.contextmanager
+def no_compilation():
+    """Asserts that XLA compiled nothing in the block: its error came before any work."""
+    before = len(COMPILES)
+    yield
+    assert len(COMPILES) == before, "the error came only after XLA compiled something"
+
 
 TINY_ENVS = {
     "grid_world_1d": {"horizon": 12},

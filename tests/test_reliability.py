@@ -3,7 +3,6 @@ problem and what is allowed, and it comes before any long work (no XLA compilati
 started when it is raised)."""
 
 import ast
-import contextlib
 import json
 import math
 import os
@@ -14,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jax import monitoring
 
 import envs
 import envs.abr
@@ -26,22 +24,9 @@ from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckp
 from idb_jax.config import field_types
 from idb_jax.runs import check_writable
 from idb_jax.trainer import TrainingDiverged
-from tests.conftest import TINY_ENVS, tiny_config
+from tests.conftest import TINY_ENVS, no_compilation, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
-COMPILES = []
-monitoring.register_event_duration_secs_listener(
-    lambda event, _secs, **kw: (
-        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
-    )
-)
-
-
-@contextlib.contextmanager
-def no_compilation():
-    before = len(COMPILES)
-    yield
-    assert len(COMPILES) == before, "the error came only after XLA compiled something"
 
 
 def lb_inputs(arrival, size):
@@ -428,3 +413,30 @@ def test_env_kwargs_not_json(capsys):
     with no_compilation(), pytest.raises(SystemExit):
         cli.main(["--env-kwargs", "{num_jobs: 3}"])
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
+
+
+def test_evaluate_nan_params():
+    """evaluate() of parameters holding NaN or inf (before: a score, -101.5, without a word) is
+    an error naming the first such array, before any rollout."""
+    import jax
+
+    from idb_jax.normalization import RunningStats
+
+    cfg = tiny_config()
+    trainer = Trainer(cfg)
+    size = trainer.spec.obs_size
+    policy_params = trainer.policy_net.init(jax.random.key(0), np.zeros(size, np.float32))
+    obs_stats = RunningStats.create(size)
+    for bad in (np.nan, np.inf):
+        broken = jax.tree.map(lambda x, bad=bad: np.full_like(x, bad), policy_params)
+        with no_compilation(), pytest.raises(ValueError) as raised:
+            idb_jax.evaluate(cfg, (broken, obs_stats))
+        assert re.fullmatch(
+            r"evaluate: params \(policy_params\) hold NaN or inf at policy_params\['params'\]"
+            r"\['MLP_0'\]\['Dense_0'\]\['bias'\]: a policy with non-finite parameters has no "
+            r"meaningful score .*",
+            str(raised.value),
+        ), str(raised.value)
+    stats = obs_stats.replace(mean=np.full(size, np.nan, np.float32))
+    with no_compilation(), pytest.raises(ValueError, match=r"NaN or inf at obs_stats.mean: "):
+        idb_jax.evaluate(cfg, (policy_params, stats))
