@@ -76,8 +76,8 @@ _JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
 class TrainConfig:
     # --- what to train ---
     preset: Preset | None = None
-    """Start from this environment's hyperparameters (sets --env too; idb_jax.presets); other
-    flags override them. Recorded in config.json."""
+    """Start from this environment's hyperparameters (sets --env too, which must then stay
+    the preset's; idb_jax.presets); other flags override them. Recorded in config.json."""
     env: str = "load_balance"
     """Environment name (see envs.registered())."""
     algo: Algo = "a2c"
@@ -359,6 +359,17 @@ def validate(cfg: TrainConfig) -> None:
         cfg.preset is None or cfg.preset in PRESETS_NAMES,
         f"preset={cfg.preset!r} is unknown; choose one of: {', '.join(PRESETS_NAMES)}",
     )
+    # A preset is named after its env. The field only records where the values came from
+    # (from_preset sets them): a config that names a preset must at least train its env.
+    if cfg.preset is not None and cfg.env != cfg.preset:
+        own = f" or use preset {cfg.env!r}" if cfg.env in PRESETS_NAMES else ""
+        raise ValueError(
+            f"preset={cfg.preset!r} is the settings of env {cfg.preset!r}, but env={cfg.env!r}: "
+            f"the preset field only records where a config's values came from and sets none of "
+            f"them. Start from the preset with idb_jax.from_preset({cfg.preset!r}, ...) or "
+            f"train.py --preset {cfg.preset} (and keep its env), or, to train {cfg.env}, drop "
+            f"the preset{own}"
+        )
     _check(cfg.algo in ALGOS, f"algo={cfg.algo!r} is unknown; choose one of: {', '.join(ALGOS)}")
     _check(
         cfg.baseline in BASELINES,

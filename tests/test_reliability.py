@@ -145,6 +145,13 @@ CASES = [
      r"^max_grad_norm must be > 0 or None \(no clipping\), got -1.0"),
     ("max-grad-norm-zero", lambda p: TrainConfig(max_grad_norm=0.0), ValueError,
      r"^max_grad_norm must be > 0 or None \(no clipping\), got 0.0"),
+    # Issue 30: silent wrong results.
+    ("preset-not-applied", lambda p: TrainConfig(preset="abr"), ValueError,
+     r"^preset='abr' is the settings of env 'abr', but env='load_balance': the preset field "
+     r"only records where a config's values came from and sets none of them\. Start from the "
+     r"preset with idb_jax.from_preset\('abr', ...\) or train.py --preset abr"),
+    ("preset-in-config-file", lambda p: config_file(p, preset="abr"), ValueError,
+     r"c.json: preset='abr' is the settings of env 'abr', but env='load_balance'"),
 ]  # fmt: skip
 
 
@@ -413,6 +420,17 @@ def test_env_kwargs_not_json(capsys):
     with no_compilation(), pytest.raises(SystemExit):
         cli.main(["--env-kwargs", "{num_jobs: 3}"])
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
+
+
+def test_preset_env_overridden(tmp_path, capsys):
+    """--preset abr --env load_balance recorded preset abr for a load_balance run."""
+    file = tmp_path / "c.json"
+    with no_compilation(), pytest.raises(SystemExit) as exit:
+        cli.main(["--preset", "abr", "--env", "load_balance", "--save-config", str(file)])
+    assert exit.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())  # tyro wraps the message in a box
+    assert "preset='abr' is the settings of env 'abr', but env='load_balance'" in err
+    assert not file.exists()
 
 
 def test_evaluate_nan_params():
