@@ -152,6 +152,18 @@ CASES = [
      r"preset with idb_jax.from_preset\('abr', ...\) or train.py --preset abr"),
     ("preset-in-config-file", lambda p: config_file(p, preset="abr"), ValueError,
      r"c.json: preset='abr' is the settings of env 'abr', but env='load_balance'"),
+    ("abr-tiny-bandwidth",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1e-10\n1 1e-10\n"})(), ValueError,
+     r"a.txt: trace: bandwidth_mbps\[0\] = 1e-10 is below 1e-06 Mbps; a sample is 0 \(an "
+     r"outage\) or at least 1e-06 Mbps"),
+    ("abr-bandwidth-underflows-float32",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1e-300\n1 1e-300\n"})(), ValueError,
+     r"a.txt: trace: bandwidth_mbps\[0\] = 1e-300 is below 1e-06 Mbps"),
+    ("abr-trace-too-slow",
+     lambda p: abr_with_traces(p, {"a.txt": "0 2e-5\n1 2e-5\n"})(), ValueError,
+     r"a.txt: trace: one period of the trace \(2 s, after which it repeats\) delivers 4e-05 "
+     r"Mbit; it must deliver at least 0.0001 Mbit \(a mean of 5e-05 Mbps over this period\), "
+     r"or a video would take more repeats of the trace to download than the trace clock counts"),
 ]  # fmt: skip
 
 

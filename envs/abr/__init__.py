@@ -11,8 +11,10 @@ length, start_s)`` in seconds and Mbps: piecewise constant, sample ``i`` holding
 ``time_s[i + 1] - time_s[i]`` seconds (the last one for 1 s), the episode starting ``start_s``
 seconds into the trace and wrapping around at its end (its period is ``time_s[length - 1] -
 time_s[0] + 1``). Zero-bandwidth samples are allowed (time passes, no byte flows); a trace with
-no positive sample is rejected. ``sample_inputs`` draws a training, test or synthetic trace
-(``input_source``; ``traces.py``, ``synthetic.py``); ``test_inputs`` draws held-out ones.
+no positive sample is rejected, and so are a positive sample below 1e-6 Mbps and a trace whose
+period delivers under 1e-4 Mbit (``traces.py``: the trace clock would overflow).
+``sample_inputs`` draws a training, test or synthetic trace (``input_source``; ``traces.py``,
+``synthetic.py``); ``test_inputs`` draws held-out ones.
 
 Dynamics (``env.py``, one step): the request waits ``link_rtt_s`` (80 ms) of trace time, then
 the chunk's bytes flow at ``bandwidth * packet_payload_portion`` (0.95); the download drains the

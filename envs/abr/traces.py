@@ -8,6 +8,11 @@ fewer than 5 traces serves all of them as both). ``test_trace_dir`` replaces the
 every trace of another folder, e.g. a public trace set the policy never trained on; traces of
 any length fit (the banks are padded to the longest trace of both folders).
 
+A positive bandwidth sample is at least ``MIN_BANDWIDTH_MBPS`` (1 bit/s; float32 would lose
+far smaller ones), and one period of a trace delivers at least ``MIN_MBIT_PER_PERIOD``: a
+slower trace would take more repeats to download a video than the trace clock counts (int32
+periods, ``clock.py``).
+
 ``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
 uniformly, from a uniform offset; ``_sample_from_bank``), ``"test"`` (the same from the test
 set) or ``"synthetic"`` (a fresh trace from a model fit to the training traces;
@@ -35,6 +40,11 @@ MAX_TRACE_LEN = 512  # default padded length of a trace; the longest Norway trac
 TEST_EVERY = 5  # every fifth trace (in file-name order) is held out for testing
 
 _BYTES_PER_MBIT = 125_000.0
+MIN_BANDWIDTH_MBPS = 1e-6  # 1 bit/s: the smallest positive sample (0 is an outage)
+# 100 bit: at the video's top bitrate a session then needs ~1e8 repeats of the trace, well
+# within the trace clock's int32 count of periods, and one chunk ~3e5, which float32 counts
+# exactly.
+MIN_MBIT_PER_PERIOD = 1e-4
 
 
 @struct.dataclass
@@ -109,6 +119,24 @@ def _check_trace(time_s: np.ndarray, bandwidth_mbps: np.ndarray) -> None:
     if not np.any(bandwidth_mbps > 0):
         raise ValueError(
             "trace: bandwidth_mbps has no positive sample, so no chunk would ever download"
+        )
+    tiny = (bandwidth_mbps > 0) & (bandwidth_mbps < MIN_BANDWIDTH_MBPS)
+    if np.any(tiny):
+        i = int(np.flatnonzero(tiny)[0])
+        raise ValueError(
+            f"trace: bandwidth_mbps[{i}] = {bandwidth_mbps[i]:g} is below {MIN_BANDWIDTH_MBPS:g} "
+            f"Mbps; a sample is 0 (an outage) or at least {MIN_BANDWIDTH_MBPS:g} Mbps (slower "
+            f"ones overflow the trace clock, or vanish in float32)"
+        )
+    # the last sample holds for 1 s, then the trace repeats
+    period = time_s[-1] - time_s[0] + 1.0
+    mbit = float(np.sum(bandwidth_mbps * np.append(np.diff(time_s), 1.0)))
+    if mbit < MIN_MBIT_PER_PERIOD:
+        raise ValueError(
+            f"trace: one period of the trace ({period:g} s, after which it repeats) delivers "
+            f"{mbit:.3g} Mbit; it must deliver at least {MIN_MBIT_PER_PERIOD:g} Mbit (a mean "
+            f"of {MIN_MBIT_PER_PERIOD / period:.3g} Mbps over this period), or a video would "
+            f"take more repeats of the trace to download than the trace clock counts"
         )
 
 
