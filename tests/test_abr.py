@@ -16,6 +16,7 @@ number of steps, so one jitted rollout (``params`` an argument) serves all the c
 from __future__ import annotations
 
 import math
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -642,3 +643,27 @@ def test_train_py_test_trace_dir_sets_the_env_parameter(tmp_path):
         cli.parse(["--env", "load_balance", "--test-trace-dir", str(tmp_path)])
     with pytest.raises(ValueError, match="no such folder"):
         cli.parse(["--preset", "abr", "--test-trace-dir", str(tmp_path / "nowhere")])
+
+
+def test_trace_folder_changed(tmp_path):
+    """Issue 30's case: a trace folder edited, or deleted, then envs.make again in the same
+    process (before, the cache keyed on the path returned the old traces both times)."""
+    folder = tmp_path / "traces"
+    folder.mkdir()
+    (folder / "a").write_text("0 1\n1 2\n")
+    (folder / "b").write_text("0 3\n1 4\n")
+
+    def bandwidths():
+        params = envs.make("abr", trace_dir=folder, num_chunks=8).default_params
+        bank = params.train_traces
+        return {n: np.asarray(bank.bandwidth_mbps[i, :2]).tolist()
+                for i, n in enumerate(params.train_names)}  # fmt: skip
+
+    assert bandwidths() == {"a": [1.0, 2.0], "b": [3.0, 4.0]}
+    (folder / "a").write_text("0 5\n1 6\n")
+    assert bandwidths() == {"a": [5.0, 6.0], "b": [3.0, 4.0]}
+    (folder / "c").write_text("0 7\n1 8\n")
+    assert bandwidths() == {"a": [5.0, 6.0], "b": [3.0, 4.0], "c": [7.0, 8.0]}
+    shutil.rmtree(folder)
+    with pytest.raises(ValueError, match=r"trace_dir '.*traces' does not exist or is not a folder"):
+        bandwidths()

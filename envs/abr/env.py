@@ -56,11 +56,13 @@ from envs.abr.traces import (
     MAX_TRACE_LEN,
     NORWAY_TRACE_DIR,
     Inputs,
+    TraceFolder,
     _as_inputs,
     _check_trace,
     _load_trace_banks,
     _sample_from_bank,
     load_chunk_bytes,
+    trace_folder,
 )
 from envs.base import InputDrivenEnv, where_done
 
@@ -130,10 +132,12 @@ class ABRState:
 
 @functools.lru_cache(maxsize=8)
 def _trace_sets(
-    trace_dir: str, max_len: int | None, num_states: int, test_dir: str | None = None
+    folder: TraceFolder, max_len: int | None, num_states: int, test: TraceFolder | None = None
 ) -> dict[str, Any]:
-    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names."""
-    sets, train = _load_trace_banks(trace_dir, max_len, test_dir)
+    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names.
+    A folder is keyed by its path and the fingerprint of its files, so one edited since is
+    read again."""
+    sets, train = _load_trace_banks(folder.path, max_len, None if test is None else test.path)
     return {**sets, "synthetic": fit_synthetic(train, num_states)}
 
 
@@ -207,9 +211,9 @@ class ABR(InputDrivenEnv):
                 f"drain_quantum_s ({drain_quantum_s}) must not exceed buffer_cap_s "
                 f"({buffer_cap_s}): a wait could then empty the buffer"
             )
-        directory = NORWAY_TRACE_DIR if trace_dir is None else Path(trace_dir)
-        test_dir = None if test_trace_dir is None else str(Path(test_trace_dir).resolve())
-        sets = _trace_sets(str(directory.resolve()), max_trace_len, int(synthetic_states), test_dir)
+        folder = trace_folder(NORWAY_TRACE_DIR if trace_dir is None else trace_dir)
+        test = None if test_trace_dir is None else trace_folder(test_trace_dir)
+        sets = _trace_sets(folder, max_trace_len, int(synthetic_states), test)
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),

@@ -11,7 +11,8 @@ any length fit (the banks are padded to the longest trace of both folders).
 A positive bandwidth sample is at least ``MIN_BANDWIDTH_MBPS`` (1 bit/s; float32 would lose
 far smaller ones), and one period of a trace delivers at least ``MIN_MBIT_PER_PERIOD``: a
 slower trace would take more repeats to download a video than the trace clock counts (int32
-periods, ``clock.py``).
+periods, ``clock.py``). A folder's traces are read again whenever its files change
+(``trace_folder``: their fingerprint keys the cache of loaded folders).
 
 ``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
 uniformly, from a uniform offset; ``_sample_from_bank``), ``"test"`` (the same from the test
@@ -22,9 +23,10 @@ test set, ``ABR.test_inputs(key, params, num)`` draws from it.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -193,15 +195,39 @@ def load_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return time_s, bandwidth_mbps
 
 
-def load_trace_dir(trace_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Every non-hidden file of ``trace_dir`` as a trace, ``{file name: (time_s, bw)}``, sorted."""
+def _trace_files(trace_dir: str | Path) -> list[Path]:
+    """The trace files of ``trace_dir``: its non-hidden files, sorted by name."""
     directory = Path(trace_dir)
     if not directory.is_dir():
         raise ValueError(f"trace_dir {str(directory)!r} does not exist or is not a folder")
     files = sorted(p for p in directory.iterdir() if p.is_file() and not p.name.startswith("."))
     if not files:
         raise ValueError(f"trace_dir {str(directory)!r} holds no trace files")
-    return {p.name: load_trace(p) for p in files}
+    return files
+
+
+def load_trace_dir(trace_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Every non-hidden file of ``trace_dir`` as a trace, ``{file name: (time_s, bw)}``, sorted."""
+    return {p.name: load_trace(p) for p in _trace_files(trace_dir)}
+
+
+class TraceFolder(NamedTuple):
+    """A trace folder as it is now: its resolved path and the sha256 of its traces."""
+
+    path: str
+    sha256: str
+
+
+def trace_folder(trace_dir: str | Path) -> TraceFolder:
+    """``trace_dir``'s ``TraceFolder``: the sha256 runs over its trace files in name order,
+    each file's name, size and bytes, so that any edit, addition or removal changes it (a
+    ``ValueError`` when the folder is gone or empty, as ``load_trace_dir``)."""
+    digest = hashlib.sha256()
+    for file in _trace_files(trace_dir):
+        data = file.read_bytes()
+        digest.update(f"{file.name}\0{len(data)}\0".encode())
+        digest.update(data)
+    return TraceFolder(str(Path(trace_dir).resolve()), digest.hexdigest())
 
 
 def split_train_test(names: list[str]) -> tuple[list[int], list[int]]:
