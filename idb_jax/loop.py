@@ -183,6 +183,19 @@ def _chunk_rows(
     return rows, env_steps
 
 
+def _history_logs(history: History, settings: int) -> tuple[list[dict], list[dict]]:
+    """The metric rows and evaluation rows of everything ``history`` holds, as the run logged
+    them chunk by chunk (the same sums in the same order, so the same bytes)."""
+    metrics = history.metric_arrays(history.iterations)
+    rows = _chunk_rows(metrics, 0, 0.0, history.iterations, settings)[0] if metrics else []
+    env_steps = {r["iteration"]: r["env_steps"] for r in rows}
+    evaluations = [
+        _evaluation_row(i, env_steps.get(i, 0.0), test_return, settings)
+        for i, test_return in zip(history.eval_iteration, history.test_return, strict=True)
+    ]
+    return rows, evaluations
+
+
 def train(
     cfg: TrainConfig,
     progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
@@ -206,7 +219,8 @@ def train(
     call also gets ``compile_seconds``, the time spent compiling the training chunk.
     ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
     ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
-    checkpoint and ends where an uninterrupted run would. ``devices``: spread the seeds (or the
+    checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
+    checkpoint's history where they are damaged). ``devices``: spread the seeds (or the
     input sequences) over these devices (default: all; ``idb_jax.sharding``). ``trainer``: a
     ``Trainer`` of ``cfg`` to run (a subclass, say); train runs ``trainer.with_placement(plan)``
     for the devices' plan, which is the trainer itself on one device. A NaN or inf in a metric
@@ -304,12 +318,16 @@ def train(
                 f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
             )
         history.add_evaluation(0, first_test)
+    env_steps = 0.0
     if writer is not None:
-        writer.start(heuristics, history.iterations if resume else None)
-        if not resume:
+        if resume:
+            rows, evaluations = _history_logs(history, len(members.settings))
+            writer.start(heuristics, (history.iterations, rows, evaluations))
+            env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
+        else:
+            writer.start(heuristics)
             writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
             checkpoints.save(0, state, history.arrays())
-    env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
     stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})

@@ -15,8 +15,10 @@
         tensorboard/        when asked for
 
 Metric means are over seeds; per-seed histories live in the checkpoints. Every file is
-rewritten atomically or appended line by line, and a resumed run first cuts the logs back to
-its checkpoint, so they never hold iterations the train state does not.
+rewritten atomically or appended line by line. A resumed run first rewrites the logs from its
+checkpoint's history, so they never hold iterations the train state does not, and a log that
+does not match that history (a damaged line, say) is kept beside it as ``NAME.damaged``
+before it is rebuilt.
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ import csv
 import io
 import itertools
 import json
+import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +45,11 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "heuristics.json",
     "sweep.json",
 )
+
+
+class DamagedLogWarning(UserWarning):
+    """A log line is damaged (not a complete JSON row): it is skipped, or, on resume, the log
+    is rebuilt from the checkpoint and the damaged file kept beside it."""
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = False) -> Path:
@@ -135,9 +144,15 @@ class RunWriter:
             self.tb = SummaryWriter(str(self.path / "tensorboard"))
         self._columns: list[str] | None = None
 
-    def start(self, heuristics: dict[str, np.ndarray], resume_iteration: int | None) -> None:
-        """A new run writes its config and heuristics; a resumed one cuts its logs back."""
-        if resume_iteration is None:
+    def start(
+        self,
+        heuristics: dict[str, np.ndarray],
+        resumed: tuple[int, list[dict[str, Any]], list[dict[str, Any]]] | None = None,
+    ) -> None:
+        """A new run writes its config and heuristics. A resumed one, ``resumed=(iteration,
+        metric rows, evaluation rows)`` (the logs of its checkpoint's history, ``iteration``
+        iterations), rewrites its logs to those rows (``_restore_log``)."""
+        if resumed is None:
             self.cfg.save(self.path / CONFIG)
             for name in (METRICS, METRICS_CSV, EVALUATIONS, SWEEP):
                 (self.path / name).unlink(missing_ok=True)
@@ -149,21 +164,46 @@ class RunWriter:
                     f"{self.path} was run with sweep {read_sweep(self.path)}; resume it with "
                     f"the same sweep, not {self.sweep}"
                 )
+            iteration, rows, evaluations = resumed
             self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
-            self._truncate(resume_iteration)
+            self._columns = list(rows[0]) if rows else None
+            self._restore_log(METRICS, _jsonl(rows), iteration)
+            self._restore_log(METRICS_CSV, _csv(rows, self._columns) if rows else "", iteration)
+            self._restore_log(EVALUATIONS, _jsonl(evaluations), iteration)
         scores = {
             k: {"mean": float(v.mean()), "std": float(v.std())} for k, v in heuristics.items()
         }
         write_atomic(self.path / HEURISTICS, json.dumps(scores, indent=2) + "\n")
 
-    def _truncate(self, iteration: int) -> None:
-        kept = {}
-        for name in (METRICS, EVALUATIONS):
-            kept[name] = [r for r in read_jsonl(self.path / name) if r["iteration"] <= iteration]
-            write_atomic(self.path / name, "".join(json.dumps(r) + "\n" for r in kept[name]))
-        rows = kept[METRICS]
-        self._columns = list(rows[0]) if rows else None
-        write_atomic(self.path / METRICS_CSV, _csv(rows, self._columns) if rows else "")
+    def _restore_log(self, name: str, text: str, iteration: int) -> None:
+        """Make the log ``name`` hold ``text``, what the checkpoint of ``iteration`` says it
+        held. A log that starts with it is cut back (its rows past the checkpoint are done
+        again); any other is damaged or was changed, and is kept as ``NAME.damaged`` (a
+        ``DamagedLogWarning`` says which line and where the copy is) before it is rebuilt."""
+        file, expected = self.path / name, text.encode()
+        current = file.read_bytes() if file.exists() else b""
+        if current.startswith(expected):
+            if current != expected:
+                write_atomic(file, text)
+            return
+        # A log that does not start with the text differs from it in some line (or lacks it).
+        old, new = current.split(b"\n"), expected.split(b"\n")
+        line = next(i for i, (a, b) in enumerate(zip(old, new, strict=False)) if a != b) + 1
+        damaged = name.endswith(".jsonl") and line in _scan_jsonl(file)[1]
+        if current:
+            kept = _free_name(self.path, f"{name}.damaged")
+            os.replace(file, kept)
+            where = f"the file as it was is kept as {kept}"
+        else:
+            where = "the file was missing or empty"
+        what = "is damaged (not a complete JSON row)" if damaged else "differs from it"
+        write_atomic(file, text)
+        warnings.warn(
+            f"{file}, line {line} {what}: rebuilt the log from the checkpoint of iteration "
+            f"{iteration}, which holds the history of every row up to it; {where}",
+            DamagedLogWarning,
+            stacklevel=3,
+        )
 
     def log(self, rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
         """Append one chunk: its per-iteration ``rows`` and the evaluation that ends it."""
@@ -193,6 +233,19 @@ class RunWriter:
             self.tb.close()
 
 
+def _free_name(folder: Path, name: str) -> Path:
+    """``folder / name``, or with the first free suffix ``-2``, ``-3``, ...: never an existing
+    file, which may be an earlier copy of a damaged log."""
+    for suffix in itertools.chain([""], (f"-{i}" for i in itertools.count(2))):
+        if not (folder / f"{name}{suffix}").exists():
+            return folder / f"{name}{suffix}"
+    raise AssertionError("unreachable: the suffixes never end")
+
+
+def _jsonl(rows: list[dict[str, Any]]) -> str:
+    return "".join(json.dumps(r) + "\n" for r in rows)
+
+
 def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     out = io.StringIO()
     # A run resumed from an older version keeps its columns (a metric added since is in the
@@ -203,16 +256,40 @@ def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return out.getvalue()
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The complete lines of a JSON-lines log (a line torn by a crash is dropped)."""
+def _scan_jsonl(path: Path) -> tuple[list[dict[str, Any]], list[int]]:
+    """The rows of a JSON-lines log and the numbers of its damaged lines: complete lines that
+    are no JSON row (an object with an iteration). A last line without its newline is neither:
+    a crash tore it, or it is being written."""
     if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
+        return [], []
+    rows, damaged = [], []
+    *lines, _torn = path.read_bytes().split(b"\n")
+    for number, line in enumerate(lines, start=1):
         try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
+            row = json.loads(line)
+        except ValueError:  # not JSON, or not text
+            row = None
+        if isinstance(row, dict) and "iteration" in row:
+            rows.append(row)
+        else:
+            damaged.append(number)
+    return rows, damaged
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The rows of a JSON-lines log. A damaged line is skipped with a ``DamagedLogWarning``
+    naming the file and the line (every other row is kept); a last line torn by a crash is
+    dropped."""
+    rows, damaged = _scan_jsonl(path)
+    if damaged:
+        lines = ", ".join(map(str, damaged))
+        warnings.warn(
+            f"{path}, line{'s' if len(damaged) > 1 else ''} {lines}: damaged (not a complete "
+            f"JSON row), skipped; the other {len(rows)} rows are read. python train.py "
+            f"--resume {path.parent} rebuilds the log from the run's latest checkpoint",
+            DamagedLogWarning,
+            stacklevel=2,
+        )
     return rows
 
 

@@ -68,7 +68,7 @@ def test_a_run_folder_holds_config_logs_checkpoints_and_a_plot(finished_run):
 
 
 def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
-    finished_run, tmp_path
+    finished_run, tmp_path, recwarn
 ):
     path, cfg, result = finished_run
     copy = tmp_path / "copy"
@@ -82,6 +82,9 @@ def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
     )
     assert (copy / "metrics.jsonl").read_text() == (path / "metrics.jsonl").read_text()
     assert (copy / "evaluations.jsonl").read_text() == (path / "evaluations.jsonl").read_text()
+    # logs that hold the checkpoint's history are cut back to it, not rebuilt
+    assert not [w for w in recwarn if "rebuilt the log" in str(w.message)]
+    assert not list(copy.glob("*.damaged*"))
 
 
 def test_resuming_with_another_config_is_refused(finished_run):
@@ -271,6 +274,39 @@ def test_resume_more_iterations(finished_run, tmp_path, capsys):
     assert sorted(int(p.name) for p in (short / "checkpoints").iterdir()) == [4, 6]
 
 
+def test_damaged_log_line(finished_run, tmp_path, recwarn):
+    """Issue 30's case at a small scale: on a finished run, the last checkpoint removed and a
+    line before the one left (line 2 of 6) cut to 25 characters. The plots' load_run skips
+    that line alone and says so; train.py --resume rebuilds the logs from the checkpoint's
+    history (before, every row after the damaged line was lost, in the jsonl and the csv) and
+    keeps the damaged file."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "damaged", drop_checkpoints=(6,))
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines(keepends=True)
+    lines[1] = lines[1][:25] + "\n"
+    (run_dir / "metrics.jsonl").write_text("".join(lines))
+    damaged = (run_dir / "metrics.jsonl").read_bytes()
+    run = load_run(run_dir)
+    assert run["metrics"]["iteration"].tolist() == [1, 3, 4, 5, 6]
+    assert [str(w.message) for w in recwarn] == [
+        f"{run_dir / 'metrics.jsonl'}, line 2: damaged (not a complete JSON row), skipped; "
+        f"the other 5 rows are read. python train.py --resume {run_dir} rebuilds the log from "
+        f"the run's latest checkpoint"
+    ]
+    recwarn.clear()
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 0
+    for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl"):
+        assert (run_dir / name).read_text() == (path / name).read_text(), name
+    kept = run_dir / "metrics.jsonl.damaged"
+    assert kept.read_bytes() == damaged
+    assert [str(w.message) for w in recwarn if "rebuilt" in str(w.message)] == [
+        f"{run_dir / 'metrics.jsonl'}, line 2 is damaged (not a complete JSON row): rebuilt the "
+        f"log from the checkpoint of iteration 4, which holds the history of every row up to "
+        f"it; the file as it was is kept as {kept}"
+    ]
+    assert sorted(p.name for p in run_dir.glob("*.damaged*")) == ["metrics.jsonl.damaged"]
+
+
 def test_checkpoint_every_2(finished_run, tmp_path, monkeypatch):
     """checkpoint_every=2 saves every second evaluation and the last iteration; a run killed
     after logging past its last checkpoint resumes from it (cutting the logs back) and ends
@@ -306,7 +342,7 @@ def test_sweeping_a_shape_field_is_refused_with_the_sweepable_list():
 SHARDING_CHECK = """
 import jax, numpy as np
 from idb_jax import train
-from tests.conftest import tiny_config
+from tests.conftest import no_compilation, snapshot, tiny_config
 assert len(jax.devices()) == 4
 for changes in (dict(num_seeds=4), dict(num_inputs=4, baseline="meta")):
     cfg = tiny_config(num_iterations=2, **changes)
