@@ -18,6 +18,7 @@ The learning curve (``RUN/plots/learning_curve.png``) is drawn after each run;
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import shlex
 import sys
@@ -44,7 +45,8 @@ class RunOptions:
     """Continue the run in this folder from its last checkpoint (only --num-iterations may
     change, to extend it)."""
     run_dir: Path | None = None
-    """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
+    """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME); it must not hold a run
+    already (continue one with --resume)."""
     runs_root: Path = Path("runs")
     """Where new run folders go when --run-dir is not given."""
     checkpoint_every: int = 1
@@ -234,6 +236,11 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    with contextlib.ExitStack() as locks:  # the run folders' locks, held until the runs end
+        return _main(sys.argv[1:] if argv is None else argv, locks)
+
+
+def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     import jax
 
     from idb_jax import train
@@ -242,22 +249,25 @@ def main(argv: list[str] | None = None) -> int:
     from idb_jax.plot import plot_run
     from idb_jax.progress import Progress
     from idb_jax.runs import (
+        RunFolderInUse,
+        check_new_run_dir,
         check_resume,
         check_writable,
         default_run_dir,
+        lock_run,
         read_sweep,
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
     from idb_jax.sweep import check_sweep
 
-    argv = sys.argv[1:] if argv is None else argv
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
             print(f"config written to {cfg.save(run.save_config)}")
             return 0
         if run.resume is not None:
+            locks.enter_context(lock_run(run.resume))  # first: a second process stops here
             sweep = sweep_from_settings(read_sweep(run.resume))
         else:
             sweep = parse_sweep(run.sweep)
@@ -273,10 +283,13 @@ def main(argv: list[str] | None = None) -> int:
                 run_dirs[baseline] = run.resume
             elif run.run_dir is not None:
                 run_dirs[baseline] = run.run_dir / baseline if run.compare else run.run_dir
+                check_new_run_dir(run_dirs[baseline])  # never overwrite a run
             else:
                 run_dirs[baseline] = default_run_dir(c, run.runs_root, sweep=bool(sweep))
             check_writable(run_dirs[baseline])  # and its checkpoints/
-    except (ValueError, FileNotFoundError, PermissionError) as e:
+            if run.resume is None:
+                locks.enter_context(lock_run(run_dirs[baseline]))
+    except (ValueError, FileNotFoundError, FileExistsError, PermissionError, RunFolderInUse) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     maybe_initialize_distributed()
@@ -303,8 +316,10 @@ def main(argv: list[str] | None = None) -> int:
             )
         except (
             CheckpointMismatch,
+            FileExistsError,
             FileNotFoundError,
             PermissionError,
+            RunFolderInUse,
             ValueError,
             TrainingDiverged,
         ) as e:

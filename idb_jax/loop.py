@@ -13,6 +13,7 @@ last good checkpoint), and a policy gradient stuck at exactly zero warns with
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 import warnings
@@ -27,7 +28,7 @@ import numpy as np
 from idb_jax import sharding
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import heuristic_test_returns
-from idb_jax.sweep import check_sweep, make_sweep
+from idb_jax.sweep import Sweep, check_sweep, make_sweep
 from idb_jax.trainer import STATE_PARTS, Trainer, TrainState
 
 
@@ -220,13 +221,16 @@ def train(
     ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
     ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
     checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
-    checkpoint's history where they are damaged). ``devices``: spread the seeds (or the
-    input sequences) over these devices (default: all; ``idb_jax.sharding``). ``trainer``: a
-    ``Trainer`` of ``cfg`` to run (a subclass, say); train runs ``trainer.with_placement(plan)``
-    for the devices' plan, which is the trainer itself on one device. A NaN or inf in a metric
-    or a parameter stops the run with ``TrainingDiverged``, naming the iteration and the
-    quantity; the run folder keeps the last good checkpoint. No figures are drawn:
-    ``idb_jax.plot.plot_run(run_dir)`` draws the learning curve of the folder.
+    checkpoint's history where they are damaged); without ``resume``, ``run_dir`` must not
+    hold a run. The run holds the folder's lock while it runs
+    (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
+    spread the seeds (or the input sequences) over these devices (default: all;
+    ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say);
+    train runs ``trainer.with_placement(plan)`` for the devices' plan, which is the trainer
+    itself on one device. A NaN or inf in a metric or a parameter stops the run with
+    ``TrainingDiverged``, naming the iteration and the quantity; the run folder keeps the last
+    good checkpoint. No figures are drawn: ``idb_jax.plot.plot_run(run_dir)`` draws the
+    learning curve of the folder.
     """
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
@@ -241,15 +245,41 @@ def train(
         from idb_jax.runs import check_resume
 
         check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
+    elif run_dir is not None:
+        from idb_jax.runs import check_new_run_dir
+
+        check_new_run_dir(Path(run_dir))  # before anything touches it (again under the lock)
     start_time = time.perf_counter()
     members = make_sweep(cfg, sweep)
     placement = sharding.plan(cfg, devices, members.size)
     # A new trainer checks the environment's parameters here.
     trainer = Trainer(cfg, placement) if trainer is None else trainer.with_placement(placement)
     if run_dir is not None:
-        from idb_jax.runs import check_writable
+        from idb_jax.runs import check_writable, lock_run
 
-        check_writable(Path(run_dir))  # and its checkpoints/, before the program compiles
+        run_dir = Path(run_dir)
+        check_writable(run_dir)  # and its checkpoints/, before the program compiles
+    with lock_run(run_dir) if run_dir is not None else contextlib.nullcontext():
+        return _train(
+            cfg, trainer, placement, members, start_time, progress_fn, run_dir, resume,
+            checkpoint_every, tensorboard, bool(sweep),
+        )  # fmt: skip
+
+
+def _train(
+    cfg: TrainConfig,
+    trainer: Trainer,
+    placement: sharding.Plan,
+    members: Sweep,
+    start_time: float,
+    progress_fn: Callable[[int, dict[str, Any]], None] | None,
+    run_dir: Path | None,
+    resume: bool,
+    checkpoint_every: int,
+    tensorboard: bool,
+    swept: bool,
+) -> TrainResult:
+    """``train``'s run, its arguments checked and its run folder (if any) locked."""
 
     def member(values: dict[str, jax.Array]) -> Trainer:
         return trainer.with_swept(values) if values else trainer
@@ -265,13 +295,14 @@ def train(
     writer = checkpoints = None
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
-        from idb_jax.runs import RunWriter
+        from idb_jax.runs import RunWriter, check_new_run_dir
 
-        run_dir = Path(run_dir)
         # config.json records the physics backend that "auto" chose (a resume elsewhere then
         # refuses "c" without a CPU instead of silently switching engines).
         physics = getattr(trainer.env, "physics", None)
         recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
+        if not resume:  # again, under the lock: no other run can claim it meanwhile
+            check_new_run_dir(run_dir)
         writer = RunWriter(run_dir, recorded, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
@@ -368,7 +399,7 @@ def train(
             stalls.add({k: v[:, :span] for k, v in metrics.items()})
             stalled = stalls.warning()
             if stalled is not None and not stalls.warned:
-                warnings.warn(stalled, PolicyStalledWarning, stacklevel=2)
+                warnings.warn(stalled, PolicyStalledWarning, stacklevel=3)  # train()'s caller
                 stalls.warned = True
             rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
@@ -404,7 +435,7 @@ def train(
         evaluations["test_return"] = evaluations["test_return"][0]
         params = jax.tree.map(lambda x: x[0], params)
     return TrainResult(
-        params, metrics, evaluations, heuristics, state, run_dir, members if sweep else None
+        params, metrics, evaluations, heuristics, state, run_dir, members if swept else None
     )
 
 

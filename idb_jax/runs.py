@@ -13,23 +13,29 @@
         checkpoints/        orbax checkpoints (train state + history), see checkpoint.py
         plots/              learning_curve.png (python -m idb_jax.plot RUN for more)
         tensorboard/        when asked for
+        .lock               the lock a run holds on its folder while it runs (``lock_run``)
 
 Metric means are over seeds; per-seed histories live in the checkpoints. Every file is
 rewritten atomically or appended line by line. A resumed run first rewrites the logs from its
 checkpoint's history, so they never hold iterations the train state does not, and a log that
 does not match that history (a damaged line, say) is kept beside it as ``NAME.damaged``
-before it is rebuilt.
+before it is rebuilt. A new run never writes into a folder that holds a run, and one process
+at a time writes a run folder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import itertools
 import json
 import os
+import threading
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,11 +51,16 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "heuristics.json",
     "sweep.json",
 )
+LOCK = ".lock"
 
 
 class DamagedLogWarning(UserWarning):
     """A log line is damaged (not a complete JSON row): it is skipped, or, on resume, the log
     is rebuilt from the checkpoint and the damaged file kept beside it."""
+
+
+class RunFolderInUse(RuntimeError):
+    """Another process holds the run folder's lock: it is training into that folder."""
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = False) -> Path:
@@ -77,6 +88,75 @@ def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = F
             f"folder with --runs-root (or --run-dir)"
         ) from None
     raise AssertionError("unreachable: the suffixes never end")
+
+
+def run_files(path: Path) -> list[str]:
+    """The files of a run that ``path`` holds (its checkpoints among them): what a new run
+    writing there would overwrite."""
+    names = (CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP)
+    found = [name for name in names if (path / name).exists()]
+    checkpoints = path / "checkpoints"
+    if checkpoints.is_dir() and any(not p.name.startswith(".") for p in checkpoints.iterdir()):
+        found.append("checkpoints/")
+    return found
+
+
+def check_new_run_dir(path: Path) -> None:
+    """A new run never overwrites one: ``FileExistsError`` when ``path`` holds a run."""
+    found = run_files(path)
+    if found:
+        raise FileExistsError(
+            f"the run folder {path} already holds a run ({', '.join(found)}), and a new run "
+            f"never overwrites one: continue it with --resume {path} (in Python: train(..., "
+            f"resume=True)), or choose another folder (or delete this one first)"
+        )
+
+
+_HELD: dict[tuple[Path, int], Any] = {}  # (folder, thread) -> its open lock file
+
+
+@contextlib.contextmanager
+def lock_run(path: str | Path) -> Iterator[None]:
+    """Hold the run folder's lock (``flock`` on ``RUN/.lock``) for the ``with`` block, or raise
+    ``RunFolderInUse`` at once when another process (or thread) holds it.
+
+    The operating system releases the lock when its process ends, however it ends, so a crash
+    never leaves a stale lock behind (the file stays; only the lock on it counts). The thread
+    that holds it may take it again (``train.py`` takes it, then ``train()``)."""
+    path = Path(path)
+    key = (path.resolve(), threading.get_ident())
+    if key in _HELD:
+        yield
+        return
+    try:
+        file = open(path / LOCK, "a+")  # noqa: SIM115 (held until the block ends)
+    except OSError as e:
+        raise PermissionError(
+            f"cannot write the run folder {path}: {e.strerror or e}; choose a writable folder "
+            f"with --run-dir (or --runs-root)"
+        ) from None
+    try:
+        fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        file.seek(0)
+        holder = file.read().strip()
+        file.close()
+        pid = f" (pid {holder})" if holder.isdigit() else ""
+        raise RunFolderInUse(
+            f"the run folder {path} is in use by another process{pid}, which is training into "
+            f"it; two runs must never write one folder. Wait for it to end (or stop it) and "
+            f"resume then, or choose another folder"
+        ) from None
+    file.seek(0)
+    file.truncate()
+    file.write(f"{os.getpid()}\n")  # for the message above, in the next process that tries
+    file.flush()
+    _HELD[key] = file
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        file.close()  # releases the lock
 
 
 def check_writable(path: Path) -> None:
@@ -108,7 +188,11 @@ def check_resume(path: Path, num_iterations: int) -> int:
     finally:
         checkpoints.close()
     if done is None:
-        raise FileNotFoundError(f"cannot resume {path}: its checkpoints/ holds no checkpoint")
+        raise FileNotFoundError(
+            f"cannot resume {path}: its checkpoints/ holds no checkpoint (the run stopped before "
+            f"its first one); start it again in another folder, e.g. python train.py --config "
+            f"{path / CONFIG}"
+        )
     if num_iterations < done:
         raise ValueError(
             f"cannot resume {path} with num_iterations={num_iterations}: it has done {done} "
@@ -154,8 +238,6 @@ class RunWriter:
         iterations), rewrites its logs to those rows (``_restore_log``)."""
         if resumed is None:
             self.cfg.save(self.path / CONFIG)
-            for name in (METRICS, METRICS_CSV, EVALUATIONS, SWEEP):
-                (self.path / name).unlink(missing_ok=True)
             if self.sweep is not None:
                 write_atomic(self.path / SWEEP, json.dumps(self.sweep, indent=2) + "\n")
         else:

@@ -6,6 +6,7 @@ import contextlib
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # The tests' programs are tiny: running them takes microseconds, compiling them (LLVM's
 # optimization passes) is the suite's cost. Optimization level 0 compiles them about twice as
@@ -96,3 +97,13 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     if os.environ.get(_OWN_CACHE) == str(os.getpid()):
         shutil.rmtree(os.environ[_CACHE_VAR], ignore_errors=True)
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` and its bytes, but the run lock's (``idb_jax.runs.LOCK``):
+    taking the lock, as a refused resume does first, writes the holder's pid there."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }

@@ -4,6 +4,8 @@ uninterrupted run."""
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,7 +15,7 @@ import pytest
 
 from idb_jax import train
 from idb_jax.checkpoint import Checkpointer
-from tests.conftest import TINY_ENVS, tiny_config
+from tests.conftest import TINY_ENVS, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 EVAL_EVERY, ITERATIONS = 3, 60
@@ -35,6 +37,30 @@ sys.argv = ["train.py", *sys.argv[2:]]
 import train
 sys.exit(train.main())
 """
+
+
+# train.py, stopped in its run before any work on the folder (at the heuristics' test) until a
+# line arrives on stdin: meanwhile it holds the run folder as a run in progress does.
+PAUSED = """
+import sys
+import idb_jax.loop as loop
+real = loop.heuristic_test_returns
+def paused(*args):
+    print("paused", flush=True)
+    sys.stdin.readline()
+    return real(*args)
+loop.heuristic_test_returns = paused
+sys.argv = ["train.py", *sys.argv[1:]]
+import train
+sys.exit(train.main())
+"""
+
+
+def wait_until_paused(proc: subprocess.Popen) -> None:
+    for line in proc.stdout:  # "resuming: RUN" comes first
+        if line == "paused\n":
+            return
+    raise AssertionError(f"it ended before it paused: {proc.communicate()[1][-3000:]}")
 
 
 def cli_args(run_dir: Path) -> list[str]:
@@ -113,3 +139,54 @@ def test_sigkill_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path, unin
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     for name in ("metrics.jsonl", "evaluations.jsonl", "metrics.csv"):
         assert (run_dir / name).read_text() == (uninterrupted / name).read_text(), name
+
+
+def test_concurrent_resume(tmp_path, uninterrupted):
+    """Issue 30's case: two --resume of one folder at once (before: one failed in orbax, the
+    other exited 0, and the logs held rows twice). The second fails at once with a clear
+    error and changes nothing; the first ends with the logs of an uninterrupted run. A run
+    killed while it holds the folder leaves no lock behind that blocks the next."""
+    run_dir = tmp_path / "r"
+    shutil.copytree(uninterrupted, run_dir)
+    shutil.rmtree(run_dir / "checkpoints" / str(ITERATIONS))
+    resume = ["--resume", str(run_dir), "--progress", "none"]
+    first = subprocess.Popen(
+        [sys.executable, "-c", PAUSED, *resume], cwd=ROOT, env=ENV, text=True,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        wait_until_paused(first)
+        before = snapshot(run_dir)
+        second = subprocess.run(
+            [sys.executable, "train.py", *resume], cwd=ROOT, env=ENV, capture_output=True,
+            text=True,
+        )  # fmt: skip
+        assert second.returncode == 2, second.stderr[-3000:]
+        assert re.fullmatch(
+            rf"train.py: error: the run folder .*/r is in use by another process \(pid "
+            rf"{first.pid}\), which is training into it; two runs must never write one "
+            rf"folder\. Wait for it to end \(or stop it\) and resume then, or choose another "
+            rf"folder\n",
+            second.stderr,
+        )
+        assert snapshot(run_dir) == before
+        out, err = first.communicate("go\n", timeout=600)
+    finally:
+        if first.poll() is None:  # the test failed while it waited
+            first.kill()
+    assert first.returncode == 0, err[-3000:]
+    for name in ("metrics.jsonl", "evaluations.jsonl", "metrics.csv"):
+        assert (run_dir / name).read_text() == (uninterrupted / name).read_text(), name
+
+    killed = subprocess.Popen(
+        [sys.executable, "-c", PAUSED, *resume], cwd=ROOT, env=ENV, text=True,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    wait_until_paused(killed)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert (run_dir / ".lock").exists()
+    from idb_jax.runs import lock_run
+
+    with lock_run(run_dir):  # the lock died with its process
+        pass

@@ -4,9 +4,11 @@ sharding over devices."""
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -20,7 +22,7 @@ from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.plot import plot_run
 from idb_jax.runs import load_run, read_jsonl
 from idb_jax.trainer import TrainingDiverged
-from tests.conftest import tiny_config
+from tests.conftest import no_compilation, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -305,6 +307,58 @@ def test_damaged_log_line(finished_run, tmp_path, recwarn):
         f"it; the file as it was is kept as {kept}"
     ]
     assert sorted(p.name for p in run_dir.glob("*.damaged*")) == ["metrics.jsonl.damaged"]
+
+
+def test_run_dir_holds_a_run(finished_run, tmp_path, capsys):
+    """--run-dir naming a finished run without --resume (before, it deleted the run's logs and
+    checkpoints and started over there) is refused before any work, from train.py and from
+    train(), and nothing in the folder changes."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "r")
+    before = snapshot(run_dir)
+    with no_compilation():
+        assert cli.main([*TINY_FLAGS, "--num-iterations", "5", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: the run folder .*/r already holds a run \(config.json, "
+        r"metrics.jsonl, metrics.csv, evaluations.jsonl, heuristics.json, checkpoints/\), and "
+        r"a new run never overwrites one: continue it with --resume .*/r \(in Python: "
+        r"train\(..., resume=True\)\), or choose another folder \(or delete this one first\)\n",
+        capsys.readouterr().err,
+    )
+    with no_compilation(), pytest.raises(FileExistsError, match=r"already holds a run"):
+        train(cfg, run_dir=run_dir)
+    assert snapshot(run_dir) == before
+
+
+def test_a_running_train_holds_its_run_folder_lock(finished_run, tmp_path):
+    """While train() writes a run folder, nothing else can take the folder's lock (tried from
+    another thread, which opens the lock file anew as another process would); it is free
+    again once train() has returned, or raised."""
+    from idb_jax.runs import RunFolderInUse, lock_run
+
+    _, cfg, _ = finished_run
+    run_dir, seen = tmp_path / "r", []
+
+    def try_lock(*args):
+        def other():
+            try:
+                with lock_run(run_dir):
+                    seen.append("free")
+            except RunFolderInUse as e:
+                seen.append(str(e))
+
+        thread = threading.Thread(target=other)
+        thread.start()
+        thread.join()
+
+    train(cfg, run_dir=run_dir, progress_fn=try_lock)
+    assert len(seen) == 3, seen  # one try per evaluation
+    assert all(f"{run_dir} is in use by another process (pid {os.getpid()})" in m for m in seen)
+    seen.clear()
+    with pytest.raises(CheckpointMismatch):  # raised inside the lock: two members, not one
+        train(cfg, run_dir=run_dir, resume=True, sweep={"learning_rate": [1e-3, 1e-2]})
+    try_lock()
+    assert seen == ["free"]
 
 
 def test_checkpoint_every_2(finished_run, tmp_path, monkeypatch):
