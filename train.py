@@ -42,8 +42,12 @@ class RunOptions:
     save_config: Path | None = None
     """Write the config (after the flags) to this JSON file and exit without training."""
     resume: Path | None = None
-    """Continue the run in this folder from its last checkpoint (only --num-iterations may
-    change, to extend it)."""
+    """Continue the run in this folder from its last checkpoint (only --num-iterations, to
+    extend it, and the speed settings --physics-threads, --unroll, --early-exit may change)."""
+    allow_config_change: bool = False
+    """With --resume: continue even though the config (flags, an edited config.json) or the
+    input data differ from the run's; the changes are printed and recorded in
+    RUN/config_changes.jsonl."""
     run_dir: Path | None = None
     """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME); it must not hold a run
     already (continue one with --resume)."""
@@ -185,7 +189,10 @@ def description() -> str:
 
 def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     """Flags over a config file (or a resumed run's config) over the defaults; checks that
-    a resume changes nothing but ``num_iterations``."""
+    the flags of a resume change nothing but ``RESUME_MAY_CHANGE`` (unless
+    --allow-config-change)."""
+    from idb_jax.runs import RESUME_MAY_CHANGE, config_changes, describe_changes
+
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config", type=Path)
     pre.add_argument("--resume", type=Path)
@@ -209,18 +216,22 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=description())
     cfg, run = cmd.cfg, cmd.run
     if run.resume is not None:
-        changed = {k: v for k, v in base.differences(cfg).items() if k != "num_iterations"}
-        if changed:
-            listed = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changed.items())
+        changed = config_changes(base.to_dict(), cfg)
+        if changed and not run.allow_config_change:
+            flags = ", ".join("--" + k.replace("_", "-") for k in RESUME_MAY_CHANGE)
             raise ValueError(
-                f"--resume continues {run.resume} with its own config; only --num-iterations "
-                f"may change, but these differ: {listed}"
+                f"--resume continues {run.resume} with its own config; only {flags} may "
+                f"change, but these differ: {describe_changes(changed)} (pass "
+                f"--allow-config-change to continue with them anyway, recorded in the run "
+                f"folder)"
             )
         if run.config is not None or run.run_dir is not None or run.sweep:
             raise ValueError(
                 "--resume takes the run's folder, config and sweep; drop --config, --run-dir "
                 "and --sweep"
             )
+    if run.allow_config_change and run.resume is None:
+        raise ValueError("--allow-config-change applies to --resume only")
     if run.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {run.checkpoint_every}")
     if run.test_trace_dir is not None:
@@ -230,7 +241,8 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
             raise ValueError(f"--test-trace-dir {run.test_trace_dir}: no such folder")
         if run.resume is not None:
             raise ValueError("--test-trace-dir with --resume would change the run's test set")
-        env_kwargs = {**cfg.env_kwargs, "test_trace_dir": str(run.test_trace_dir)}
+        # resolved: a resume from another working directory must test on the same folder
+        env_kwargs = {**cfg.env_kwargs, "test_trace_dir": str(run.test_trace_dir.resolve())}
         cfg = cfg.replace(env_kwargs=env_kwargs)
     return cfg, run
 
@@ -249,18 +261,22 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     from idb_jax.plot import plot_run
     from idb_jax.progress import Progress
     from idb_jax.runs import (
+        CONFIG_CHANGES,
         RunFolderInUse,
         check_new_run_dir,
         check_resume,
         check_writable,
         default_run_dir,
+        describe_changes,
         lock_run,
         read_sweep,
+        resume_changes,
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
     from idb_jax.sweep import check_sweep
 
+    changes = {}
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
@@ -276,6 +292,8 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         configs = {cfg.baseline: cfg} | compared_configs(cfg, run)
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
+            data = env.input_data(env.default_params)
+            changes = resume_changes(run.resume, cfg, data, run.allow_config_change)
         # A new run's folder is created here, atomically (its own, among runs started at once).
         run_dirs = {}
         for baseline, c in configs.items():
@@ -292,6 +310,12 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     except (ValueError, FileNotFoundError, FileExistsError, PermissionError, RunFolderInUse) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
+    if changes:
+        print(
+            f"resuming with a changed config (--allow-config-change): {describe_changes(changes)}"
+            f"; recorded in {run.resume / CONFIG_CHANGES}",
+            flush=True,
+        )
     maybe_initialize_distributed()
     if len(jax.devices()) > 1:  # say how the run is spread (train() warns if it cannot be)
         members = cfg.num_seeds * math.prod(len(v) for v in sweep.values())
@@ -313,6 +337,7 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
                 checkpoint_every=run.checkpoint_every,
                 tensorboard=run.tensorboard,
                 sweep=sweep,
+                allow_config_change=run.allow_config_change,
             )
         except (
             CheckpointMismatch,

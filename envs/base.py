@@ -25,6 +25,9 @@ The contract, in full (the methods of ``InputDrivenEnv`` below):
   ``done=True``, a zero reward and the final observation.
 - ``input_features(inputs, params)`` is ``f32[episode_length, F]``, what an input-dependent
   baseline (never the policy) may read of ``z``.
+- ``input_data(params)`` names the files the inputs are read from and their fingerprints
+  (none by default; ``abr``'s trace folders), which a run records so that a resume on other
+  data is refused.
 """
 
 from __future__ import annotations
@@ -78,6 +81,11 @@ class InputDrivenEnv(abc.ABC):
         held-out data set (``abr``'s test traces) override this.
         """
         return jax.vmap(lambda k: self.sample_inputs(k, params))(jax.random.split(key, num))
+
+    def input_data(self, params: PyTree) -> dict[str, dict[str, str]]:
+        """The files the inputs come from, ``{parameter: {"path": ..., "sha256": ...}}``: what
+        a run records of its data (none by default: inputs drawn from a model)."""
+        return {}
 
     may_end_early: ClassVar[bool] = False
     """Whether an episode can end before ``episode_length`` (a walker that falls): training then

@@ -6,7 +6,9 @@ A checkpoint is a flat dict of arrays (the train state's leaves in tree order, P
 their raw key data); the structure comes back from the run's own config (``Trainer.init``
 traced abstractly), so a checkpoint from another config is detected leaf by leaf. Orbax
 writes each step into a temporary folder and renames it when complete, so a crash mid-write
-leaves the previous checkpoint as the latest one.
+leaves the previous checkpoint as the latest one. Each checkpoint also records, as JSON metadata
+(``record``), the run that wrote it: its config and the fingerprints of its input data, which
+a resume is checked against (``idb_jax.runs.check_resume``).
 """
 
 from __future__ import annotations
@@ -70,14 +72,24 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, enable_async_checkpointing=False
         )
-        self.manager = ocp.CheckpointManager(self.folder, options=options)
+        # The handler named up front: reading a step's metadata then needs no restore first.
+        self.manager = ocp.CheckpointManager(
+            self.folder, options=options, item_handlers=ocp.StandardCheckpointHandler()
+        )
 
     def latest(self) -> int | None:
         """Iterations done at the latest complete checkpoint (None: there is none)."""
         return self.manager.latest_step()
 
-    def save(self, iteration: int, state: Any, history: dict[str, np.ndarray]) -> None:
-        """Write a checkpoint; refuses (``NonFiniteCheckpoint``) one that holds NaN or inf."""
+    def save(
+        self,
+        iteration: int,
+        state: Any,
+        history: dict[str, np.ndarray],
+        record: dict[str, Any] | None = None,
+    ) -> None:
+        """Write a checkpoint, with ``record`` (JSON: what wrote it) as its metadata; refuses
+        (``NonFiniteCheckpoint``) one that holds NaN or inf."""
         item = {"state": _flatten_state(state), "history": dict(history)}  # on the host
         bad = first_nonfinite(item)
         if bad:
@@ -90,8 +102,20 @@ class Checkpointer:
                 f"refusing to checkpoint iteration {iteration} in {self.folder}: {bad} holds "
                 f"NaN or inf, and a checkpoint must be a good state to resume from"
             )
-        self.manager.save(iteration, args=ocp.args.StandardSave(item), force=True)
+        metadata = None if record is None else {"run": record}
+        self.manager.save(
+            iteration, args=ocp.args.StandardSave(item), force=True, custom_metadata=metadata
+        )
         self.manager.wait_until_finished()
+
+    def record(self, iteration: int | None = None) -> dict[str, Any] | None:
+        """The ``record`` saved with the checkpoint at ``iteration`` (default: the latest),
+        read without restoring any array; None for a checkpoint written without one (by a
+        version before records)."""
+        step = self.latest() if iteration is None else iteration
+        if step is None:
+            return None
+        return self.manager.metadata(step).custom_metadata.get("run")
 
     def restore(self, template: Any, iteration: int | None = None) -> tuple[Any, dict]:
         """The state (structured like ``template``, e.g. ``jax.eval_shape`` of the init) and

@@ -207,6 +207,7 @@ def train(
     tensorboard: bool = False,
     devices: list | None = None,
     sweep: dict[str, Any] | None = None,
+    allow_config_change: bool = False,
 ) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds in one program.
 
@@ -221,8 +222,10 @@ def train(
     ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
     ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
     checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
-    checkpoint's history where they are damaged); without ``resume``, ``run_dir`` must not
-    hold a run. The run holds the folder's lock while it runs
+    checkpoint's history where they are damaged). A resume with a config (or input data) other
+    than the checkpoint's is refused unless ``allow_config_change`` (the changes are then
+    recorded in the run folder; ``idb_jax.runs.resume_changes``); without ``resume``,
+    ``run_dir`` must not hold a run. The run holds the folder's lock while it runs
     (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
     spread the seeds (or the input sequences) over these devices (default: all;
     ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say);
@@ -262,7 +265,7 @@ def train(
     with lock_run(run_dir) if run_dir is not None else contextlib.nullcontext():
         return _train(
             cfg, trainer, placement, members, start_time, progress_fn, run_dir, resume,
-            checkpoint_every, tensorboard, bool(sweep),
+            checkpoint_every, tensorboard, allow_config_change, bool(sweep),
         )  # fmt: skip
 
 
@@ -277,6 +280,7 @@ def _train(
     resume: bool,
     checkpoint_every: int,
     tensorboard: bool,
+    allow_config_change: bool,
     swept: bool,
 ) -> TrainResult:
     """``train``'s run, its arguments checked and its run folder (if any) locked."""
@@ -292,17 +296,22 @@ def _train(
     # On several hosts the seed axis spans processes: gather it everywhere to log it.
     fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
 
-    writer = checkpoints = None
+    writer = checkpoints = record = None
+    changes: dict[str, tuple[Any, Any]] = {}
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
-        from idb_jax.runs import RunWriter, check_new_run_dir
+        from idb_jax.runs import RunWriter, check_new_run_dir, resume_changes, run_record
 
         # config.json records the physics backend that "auto" chose (a resume elsewhere then
         # refuses "c" without a CPU instead of silently switching engines).
         physics = getattr(trainer.env, "physics", None)
         recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
-        if not resume:  # again, under the lock: no other run can claim it meanwhile
+        input_data = trainer.env.input_data(trainer.env_params)
+        if resume:  # under the lock: the checkpoint it reads cannot change meanwhile
+            changes = resume_changes(run_dir, recorded, input_data, allow_config_change)
+        else:  # again, under the lock: no other run can claim it meanwhile
             check_new_run_dir(run_dir)
+        record = run_record(recorded, input_data)
         writer = RunWriter(run_dir, recorded, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
@@ -353,12 +362,12 @@ def _train(
     if writer is not None:
         if resume:
             rows, evaluations = _history_logs(history, len(members.settings))
-            writer.start(heuristics, (history.iterations, rows, evaluations))
+            writer.start(heuristics, (history.iterations, rows, evaluations), changes)
             env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
         else:
             writer.start(heuristics)
             writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
-            checkpoints.save(0, state, history.arrays())
+            checkpoints.save(0, state, history.arrays(), record)
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
     stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
@@ -387,7 +396,7 @@ def _train(
                 where = ""
                 if checkpoints is not None:
                     if checkpoints.latest() != first:
-                        checkpoints.save(first, state, history.arrays())
+                        checkpoints.save(first, state, history.arrays(), record)
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
                 raise TrainingDiverged(
                     f"training diverged at iteration {first + offset + 1} ({which(index)}): "
@@ -407,7 +416,7 @@ def _train(
                     rows, _evaluation_row(done, env_steps, test_returns, len(members.settings))
                 )
                 if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
-                    checkpoints.save(done, new_state, history.arrays())
+                    checkpoints.save(done, new_state, history.arrays(), record)
             state = new_state
             if progress_fn is not None:
                 summary = {k: float(np.mean(v[:, : done - first])) for k, v in metrics.items()}

@@ -13,6 +13,7 @@
         checkpoints/        orbax checkpoints (train state + history), see checkpoint.py
         plots/              learning_curve.png (python -m idb_jax.plot RUN for more)
         tensorboard/        when asked for
+        config_changes.jsonl  what a resume with --allow-config-change changed, and when
         .lock               the lock a run holds on its folder while it runs (``lock_run``)
 
 Metric means are over seeds; per-seed histories live in the checkpoints. Every file is
@@ -51,7 +52,14 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "heuristics.json",
     "sweep.json",
 )
-LOCK = ".lock"
+CONFIG_CHANGES, LOCK = "config_changes.jsonl", ".lock"
+
+RESUME_MAY_CHANGE = ("num_iterations", "physics_threads", "unroll", "early_exit")
+"""The fields a resume may change without ``allow_config_change``: ``num_iterations`` extends
+the run (never below what is done), and the others set only how fast it runs (the C physics'
+host threads, the rollout loop's unroll, stopping a batch once its episodes ended), never
+what it computes. Every other field defines the experiment (``physics`` among them: it
+chooses the simulator)."""
 
 
 class DamagedLogWarning(UserWarning):
@@ -176,6 +184,26 @@ def check_writable(path: Path) -> None:
             ) from None
 
 
+def run_record(cfg: TrainConfig, input_data: dict[str, Any]) -> dict[str, Any]:
+    """What each checkpoint records of the run that wrote it (``Checkpointer.save``): the
+    config (the physics backend resolved) and the fingerprints of the environment's input
+    data (``InputDrivenEnv.input_data``)."""
+    return {"config": cfg.to_dict(), "input_data": input_data}
+
+
+def config_changes(before: dict[str, Any], after: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """``{field: (before, after)}`` for the fields a resume must not change silently (all
+    but ``RESUME_MAY_CHANGE``); ``before`` is ``TrainConfig.to_dict`` of a config, as JSON
+    gives it back (a field it lacks, added by a later version, counts as its default)."""
+    new, defaults = after.to_dict(), TrainConfig().to_dict()
+    old = {k: before.get(k, defaults[k]) for k in new}
+    return {k: (old[k], new[k]) for k in new if old[k] != new[k] and k not in RESUME_MAY_CHANGE}
+
+
+def describe_changes(changes: dict[str, tuple[Any, Any]]) -> str:
+    return ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changes.items())
+
+
 def check_resume(path: Path, num_iterations: int) -> int:
     """The iterations the run in ``path`` has done (its latest checkpoint, which ``--resume``
     continues from). A resume may keep ``num_iterations`` or raise it (to extend a finished
@@ -200,6 +228,65 @@ def check_resume(path: Path, num_iterations: int) -> int:
             f"extends the run), or start a new run"
         )
     return done
+
+
+def resume_changes(
+    path: Path,
+    cfg: TrainConfig,
+    input_data: dict[str, Any],
+    allow_config_change: bool = False,
+) -> dict[str, tuple[Any, Any]]:
+    """What resuming the run in ``path`` with ``cfg`` and ``input_data`` (the environment's,
+    ``InputDrivenEnv.input_data``) changes of what its latest checkpoint recorded: ``{field:
+    (before, after)}``, and ``{"input_data.NAME": (before, after)}`` for input data whose
+    fingerprint changed (a trace folder edited since, or a relative path that now names
+    another folder).
+
+    Any such change, made by a flag or by editing config.json, is refused with a
+    ``ValueError`` unless ``allow_config_change``: a resume continues the same experiment, and
+    only ``RESUME_MAY_CHANGE`` may differ. A checkpoint of a version that recorded nothing is
+    checked against config.json."""
+    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
+
+    checkpoints = Checkpointer(path / "checkpoints")
+    try:
+        done, record = checkpoints.latest(), checkpoints.record()
+    finally:
+        checkpoints.close()
+    if record is not None:
+        before, source = record["config"], f"its checkpoint of iteration {done}"
+    elif (path / CONFIG).is_file():
+        before, source = json.loads((path / CONFIG).read_text()), CONFIG
+    else:
+        return {}
+    changes = config_changes(before, cfg)
+    changed = describe_changes(changes)
+    for name, now in input_data.items():
+        then = (record or {}).get("input_data", {}).get(name)
+        if then is None:
+            continue
+        if then["sha256"] != now["sha256"]:
+            changes[f"input_data.{name}"] = (then, now)
+            changed += (", " if changed else "") + (
+                f"the files of {name} ({then['path']}, sha256 {then['sha256'][:12]}...; now "
+                f"{now['path']}, sha256 {now['sha256'][:12]}...), on which the earlier "
+                f"iterations trained or tested"
+            )
+        elif then["path"] != now["path"]:
+            warnings.warn(
+                f"resuming {path}: {name} is now {now['path']} (it was {then['path']}); its "
+                f"files are the same (sha256 {now['sha256'][:12]}...), so the run goes on",
+                stacklevel=2,
+            )
+    if changes and not allow_config_change:
+        raise ValueError(
+            f"cannot resume {path}: it differs from what {source} recorded in {changed}. A "
+            f"resume continues the same experiment; only {', '.join(RESUME_MAY_CHANGE)} may "
+            f"change. Undo the change (in config.json, the flags or the data), start a new run, "
+            f"or pass --allow-config-change (in Python: train(..., allow_config_change=True)) "
+            f"to continue with it anyway, recorded in {path / CONFIG_CHANGES}"
+        )
+    return changes
 
 
 class RunWriter:
@@ -232,10 +319,12 @@ class RunWriter:
         self,
         heuristics: dict[str, np.ndarray],
         resumed: tuple[int, list[dict[str, Any]], list[dict[str, Any]]] | None = None,
+        changes: dict[str, tuple[Any, Any]] | None = None,
     ) -> None:
         """A new run writes its config and heuristics. A resumed one, ``resumed=(iteration,
         metric rows, evaluation rows)`` (the logs of its checkpoint's history, ``iteration``
-        iterations), rewrites its logs to those rows (``_restore_log``)."""
+        iterations), rewrites its logs to those rows (``_restore_log``) and records the
+        ``changes`` to its config that ``--allow-config-change`` let through."""
         if resumed is None:
             self.cfg.save(self.path / CONFIG)
             if self.sweep is not None:
@@ -247,6 +336,11 @@ class RunWriter:
                     f"the same sweep, not {self.sweep}"
                 )
             iteration, rows, evaluations = resumed
+            if changes:
+                change = {"iteration": iteration, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                change["changes"] = {k: {"before": a, "after": b} for k, (a, b) in changes.items()}
+                with open(self.path / CONFIG_CHANGES, "a") as f:
+                    f.write(json.dumps(change) + "\n")
             self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
             self._columns = list(rows[0]) if rows else None
             self._restore_log(METRICS, _jsonl(rows), iteration)

@@ -16,6 +16,7 @@ number of steps, so one jitted rollout (``params`` an argument) serves all the c
 from __future__ import annotations
 
 import math
+import re
 import shutil
 
 import jax
@@ -667,3 +668,43 @@ def test_trace_folder_changed(tmp_path):
     shutil.rmtree(folder)
     with pytest.raises(ValueError, match=r"trace_dir '.*traces' does not exist or is not a folder"):
         bandwidths()
+
+
+def test_relative_test_trace_dir(tmp_path, monkeypatch, capsys):
+    """Issue 30's case: a relative --test-trace-dir (before, stored as given, so a resume from
+    another working directory tested on that directory's traces). It is stored resolved, and
+    each checkpoint records the traces' fingerprint: a resume after they changed is refused,
+    naming the folder."""
+    import train as cli
+
+    for where, mbps in (("a", 1.0), ("b", 3.0)):
+        (tmp_path / where / "traces").mkdir(parents=True)
+        (tmp_path / where / "traces" / "t").write_text(f"0 {mbps}\n1 {mbps}\n")
+    monkeypatch.chdir(tmp_path / "a")
+    argv = ["--preset", "abr", "--env-kwargs", '{"num_chunks": 8}', "--test-trace-dir", "traces"]
+    cfg, _ = cli.parse(argv)
+    assert cfg.env_kwargs["test_trace_dir"] == str((tmp_path / "a" / "traces").resolve())
+    from idb_jax.checkpoint import Checkpointer
+    from idb_jax.runs import run_record
+
+    # the run folder of this config at its first checkpoint, as train() writes it
+    run_dir = tmp_path / "run"
+    cfg.save(run_dir / "config.json")
+    env = cfg.make_env()
+    checkpoints = Checkpointer(run_dir / "checkpoints")
+    record = run_record(cfg, env.input_data(env.default_params))
+    checkpoints.save(0, {"x": np.zeros(2)}, {"eval_iteration": np.arange(1)}, record)
+    checkpoints.close()
+
+    monkeypatch.chdir(tmp_path / "b")  # another working directory, with a traces/ of its own
+    resumed, _ = cli.parse(["--resume", str(run_dir)])
+    assert resumed.make_env().default_params.test_traces.bandwidth_mbps[0, 0] == 1.0  # a's
+    (tmp_path / "a" / "traces" / "t").write_text("0 2\n1 2\n")  # edited since the run began
+    assert cli.main(["--resume", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*/run: it differs from what its checkpoint of "
+        r"iteration 0 recorded in the files of test_trace_dir \(.*/a/traces, sha256 "
+        r"[0-9a-f]{12}\.\.\.; now .*/a/traces, sha256 [0-9a-f]{12}\.\.\.\), on which the "
+        r"earlier iterations trained or tested\. .* --allow-config-change .*\n",
+        capsys.readouterr().err,
+    )

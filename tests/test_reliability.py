@@ -412,12 +412,14 @@ def test_nan_at_iteration_0(tmp_path):
 
 
 def test_checkpoint_of_another_config(tmp_path):
+    """With --allow-config-change (without it, the change itself is refused first)."""
     cfg = tiny_config(num_iterations=2, eval_every=2)
     train(cfg, run_dir=tmp_path / "r")
+    resume = {"run_dir": tmp_path / "r", "resume": True, "allow_config_change": True}
     with pytest.raises(CheckpointMismatch, match=r"does not match this config: array \d+"):
-        train(cfg.replace(hidden_sizes=(8, 8)), run_dir=tmp_path / "r", resume=True)
+        train(cfg.replace(hidden_sizes=(8, 8)), **resume)
     with pytest.raises(CheckpointMismatch, match=r"holds \d+ arrays but this config"):
-        train(cfg.replace(baseline="multi"), run_dir=tmp_path / "r", resume=True)
+        train(cfg.replace(baseline="multi"), **resume)
 
 
 def test_resume_changed_config(tmp_path, capsys):
@@ -425,7 +427,12 @@ def test_resume_changed_config(tmp_path, capsys):
     (tmp_path / "r" / "checkpoints").mkdir()
     with no_compilation():
         assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
-    assert "only --num-iterations may change, but these differ: gamma" in capsys.readouterr().err
+    assert re.search(
+        r"only --num-iterations, --physics-threads, --unroll, --early-exit may change, but these "
+        r"differ: gamma \(0.995 -> 0.9\) \(pass --allow-config-change to continue with them "
+        r"anyway, recorded in the run folder\)",
+        capsys.readouterr().err,
+    )
 
 
 def test_env_kwargs_not_json(capsys):

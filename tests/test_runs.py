@@ -90,9 +90,14 @@ def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
 
 
 def test_resuming_with_another_config_is_refused(finished_run):
+    """Refused as a change of the config; and, when the user lets the config change, because
+    the checkpoint does not fit it."""
     path, cfg, _ = finished_run
+    other = cfg.replace(hidden_sizes=(32, 8))
+    with pytest.raises(ValueError, match=r"cannot resume .* hidden_sizes \(\[16, 8\] -> "):
+        train(other, run_dir=path, resume=True)
     with pytest.raises(CheckpointMismatch, match="does not match this config"):
-        train(cfg.replace(hidden_sizes=(32, 8)), run_dir=path, resume=True)
+        train(other, run_dir=path, resume=True, allow_config_change=True)
 
 
 class PoisonedUpdate(Trainer):
@@ -204,7 +209,9 @@ def test_cli_compare_refuses_bad_baselines_before_any_work(tmp_path, capsys, fla
 def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
     path, _, _ = finished_run
     assert cli.main(["--resume", str(path), "--learning-rate", "0.5"]) == 2
-    assert "only --num-iterations may change" in capsys.readouterr().err
+    assert "only --num-iterations, --physics-threads, --unroll, --early-exit may change" in (
+        capsys.readouterr().err
+    )
 
 
 def test_cli_bad_values_fail_before_any_work(tmp_path, capsys):
@@ -359,6 +366,47 @@ def test_a_running_train_holds_its_run_folder_lock(finished_run, tmp_path):
         train(cfg, run_dir=run_dir, resume=True, sweep={"learning_rate": [1e-3, 1e-2]})
     try_lock()
     assert seen == ["free"]
+
+
+def test_resume_edited_config(finished_run, tmp_path, capsys):
+    """Issue 30's case: config.json edited (test_seed, learning_rate, env_kwargs) and resumed
+    (before, it ran on, two experiments in one log). Refused before any work, naming each
+    change, and nothing changes; --allow-config-change goes on, says so on stdout and
+    records it in the run folder."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "edited")
+    cfg.replace(test_seed=1, learning_rate=0.01, env_kwargs={"num_jobs": 12}).save(
+        run_dir / "config.json"
+    )
+    before = snapshot(run_dir)
+    with no_compilation():
+        assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*/edited: it differs from what its checkpoint of "
+        r"iteration 6 recorded in env_kwargs \(\{'num_jobs': 24\} -> \{'num_jobs': 12\}\), "
+        r"learning_rate \(0.001 -> 0.01\), test_seed \(12345 -> 1\)\. A resume continues the "
+        r"same experiment; only num_iterations, physics_threads, unroll, early_exit may "
+        r"change\. .* pass --allow-config-change .* recorded in .*/edited/config_changes.jsonl\n",
+        capsys.readouterr().err,
+    )
+    assert snapshot(run_dir) == before
+
+    # seed: a field that defines the run, though no compiled program depends on it
+    run_dir = copy_run(path, tmp_path / "allowed", drop_checkpoints=(6,))
+    cfg.replace(seed=5).save(run_dir / "config.json")
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
+    capsys.readouterr()
+    args = ["--resume", str(run_dir), "--progress", "none", "--allow-config-change"]
+    assert cli.main(args) == 0
+    assert (
+        f"resuming with a changed config (--allow-config-change): seed (0 -> 5); recorded in "
+        f"{run_dir / 'config_changes.jsonl'}"
+    ) in capsys.readouterr().out
+    [change] = read_jsonl(run_dir / "config_changes.jsonl")
+    assert change["iteration"] == 4 and change["changes"] == {"seed": {"before": 0, "after": 5}}
+    assert TrainConfig.load(run_dir / "config.json") == cfg.replace(seed=5)
+    # the checkpoints written since record the new config: a plain resume is one again
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 0
 
 
 def test_checkpoint_every_2(finished_run, tmp_path, monkeypatch):

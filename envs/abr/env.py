@@ -107,6 +107,8 @@ class ABRParams:
     input_source: str = struct.field(pytree_node=False, default="train")
     train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    # (parameter, folder as given or "bundled: NAME", sha256 of its traces): ABR.input_data
+    trace_folders: tuple[tuple[str, str, str], ...] = struct.field(pytree_node=False, default=())
 
     @property
     def bitrates_mbps(self) -> jax.Array:
@@ -214,6 +216,11 @@ class ABR(InputDrivenEnv):
         folder = trace_folder(NORWAY_TRACE_DIR if trace_dir is None else trace_dir)
         test = None if test_trace_dir is None else trace_folder(test_trace_dir)
         sets = _trace_sets(folder, max_trace_len, int(synthetic_states), test)
+        # the bundled traces by name: their path is where this copy of envs is installed
+        shown = f"bundled: {NORWAY_TRACE_DIR.name}" if trace_dir is None else folder.path
+        folders = (("trace_dir", shown, folder.sha256),)
+        if test is not None:
+            folders += (("test_trace_dir", test.path, test.sha256),)
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),
@@ -236,7 +243,13 @@ class ABR(InputDrivenEnv):
             input_source=input_source,
             train_names=sets["train_names"],
             test_names=sets["test_names"],
+            trace_folders=folders,
         )
+
+    def input_data(self, params: ABRParams) -> dict[str, dict[str, str]]:
+        """The trace folders the inputs come from: ``trace_dir`` (training, and testing unless
+        ``test_trace_dir`` is given) and ``test_trace_dir``, each ``{"path", "sha256"}``."""
+        return {name: {"path": path, "sha256": sha} for name, path, sha in params.trace_folders}
 
     # --- inputs ---------------------------------------------------------------------------------
     def sample_inputs(self, key: jax.Array, params: ABRParams) -> Inputs:
