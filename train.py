@@ -18,6 +18,7 @@ The learning curve (``RUN/plots/learning_curve.png``) is drawn after each run;
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import shlex
 import sys
@@ -41,10 +42,15 @@ class RunOptions:
     save_config: Path | None = None
     """Write the config (after the flags) to this JSON file and exit without training."""
     resume: Path | None = None
-    """Continue the run in this folder from its last checkpoint (only --num-iterations may
-    change, to extend it)."""
+    """Continue the run in this folder from its last checkpoint (only --num-iterations, to
+    extend it, and the speed settings --physics-threads, --unroll, --early-exit may change)."""
+    allow_config_change: bool = False
+    """With --resume: continue even though the config (flags, an edited config.json) or the
+    input data differ from the run's; the changes are printed and recorded in
+    RUN/config_changes.jsonl."""
     run_dir: Path | None = None
-    """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME)."""
+    """The run folder (default: RUNS_ROOT/ENV-ALGO-BASELINE-DATE-TIME); it must not hold a run
+    already (continue one with --resume)."""
     runs_root: Path = Path("runs")
     """Where new run folders go when --run-dir is not given."""
     checkpoint_every: int = 1
@@ -183,7 +189,10 @@ def description() -> str:
 
 def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     """Flags over a config file (or a resumed run's config) over the defaults; checks that
-    a resume changes nothing but ``num_iterations``."""
+    the flags of a resume change nothing but ``RESUME_MAY_CHANGE`` (unless
+    --allow-config-change)."""
+    from idb_jax.runs import RESUME_MAY_CHANGE, config_changes, describe_changes
+
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config", type=Path)
     pre.add_argument("--resume", type=Path)
@@ -207,18 +216,22 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     cmd = tyro.cli(Command, args=argv, default=Command(cfg=base), description=description())
     cfg, run = cmd.cfg, cmd.run
     if run.resume is not None:
-        changed = {k: v for k, v in base.differences(cfg).items() if k != "num_iterations"}
-        if changed:
-            listed = ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changed.items())
+        changed = config_changes(base.to_dict(), cfg)
+        if changed and not run.allow_config_change:
+            flags = ", ".join("--" + k.replace("_", "-") for k in RESUME_MAY_CHANGE)
             raise ValueError(
-                f"--resume continues {run.resume} with its own config; only --num-iterations "
-                f"may change, but these differ: {listed}"
+                f"--resume continues {run.resume} with its own config; only {flags} may "
+                f"change, but these differ: {describe_changes(changed)} (pass "
+                f"--allow-config-change to continue with them anyway, recorded in the run "
+                f"folder)"
             )
         if run.config is not None or run.run_dir is not None or run.sweep:
             raise ValueError(
                 "--resume takes the run's folder, config and sweep; drop --config, --run-dir "
                 "and --sweep"
             )
+    if run.allow_config_change and run.resume is None:
+        raise ValueError("--allow-config-change applies to --resume only")
     if run.checkpoint_every < 1:
         raise ValueError(f"--checkpoint-every must be >= 1, got {run.checkpoint_every}")
     if run.test_trace_dir is not None:
@@ -228,12 +241,18 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
             raise ValueError(f"--test-trace-dir {run.test_trace_dir}: no such folder")
         if run.resume is not None:
             raise ValueError("--test-trace-dir with --resume would change the run's test set")
-        env_kwargs = {**cfg.env_kwargs, "test_trace_dir": str(run.test_trace_dir)}
+        # resolved: a resume from another working directory must test on the same folder
+        env_kwargs = {**cfg.env_kwargs, "test_trace_dir": str(run.test_trace_dir.resolve())}
         cfg = cfg.replace(env_kwargs=env_kwargs)
     return cfg, run
 
 
 def main(argv: list[str] | None = None) -> int:
+    with contextlib.ExitStack() as locks:  # the run folders' locks, held until the runs end
+        return _main(sys.argv[1:] if argv is None else argv, locks)
+
+
+def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     import jax
 
     from idb_jax import train
@@ -242,22 +261,29 @@ def main(argv: list[str] | None = None) -> int:
     from idb_jax.plot import plot_run
     from idb_jax.progress import Progress
     from idb_jax.runs import (
+        CONFIG_CHANGES,
+        RunFolderInUse,
+        check_new_run_dir,
         check_resume,
         check_writable,
         default_run_dir,
+        describe_changes,
+        lock_run,
         read_sweep,
+        resume_changes,
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
     from idb_jax.sweep import check_sweep
 
-    argv = sys.argv[1:] if argv is None else argv
+    changes = {}
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
             print(f"config written to {cfg.save(run.save_config)}")
             return 0
         if run.resume is not None:
+            locks.enter_context(lock_run(run.resume))  # first: a second process stops here
             sweep = sweep_from_settings(read_sweep(run.resume))
         else:
             sweep = parse_sweep(run.sweep)
@@ -266,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         configs = {cfg.baseline: cfg} | compared_configs(cfg, run)
         if run.resume is not None:
             check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
+            data = env.input_data(env.default_params)
+            changes = resume_changes(run.resume, cfg, data, run.allow_config_change)
         # A new run's folder is created here, atomically (its own, among runs started at once).
         run_dirs = {}
         for baseline, c in configs.items():
@@ -273,12 +301,21 @@ def main(argv: list[str] | None = None) -> int:
                 run_dirs[baseline] = run.resume
             elif run.run_dir is not None:
                 run_dirs[baseline] = run.run_dir / baseline if run.compare else run.run_dir
+                check_new_run_dir(run_dirs[baseline])  # never overwrite a run
             else:
                 run_dirs[baseline] = default_run_dir(c, run.runs_root, sweep=bool(sweep))
             check_writable(run_dirs[baseline])  # and its checkpoints/
-    except (ValueError, FileNotFoundError, PermissionError) as e:
+            if run.resume is None:
+                locks.enter_context(lock_run(run_dirs[baseline]))
+    except (ValueError, FileNotFoundError, FileExistsError, PermissionError, RunFolderInUse) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
+    if changes:
+        print(
+            f"resuming with a changed config (--allow-config-change): {describe_changes(changes)}"
+            f"; recorded in {run.resume / CONFIG_CHANGES}",
+            flush=True,
+        )
     maybe_initialize_distributed()
     if len(jax.devices()) > 1:  # say how the run is spread (train() warns if it cannot be)
         members = cfg.num_seeds * math.prod(len(v) for v in sweep.values())
@@ -300,11 +337,14 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint_every=run.checkpoint_every,
                 tensorboard=run.tensorboard,
                 sweep=sweep,
+                allow_config_change=run.allow_config_change,
             )
         except (
             CheckpointMismatch,
+            FileExistsError,
             FileNotFoundError,
             PermissionError,
+            RunFolderInUse,
             ValueError,
             TrainingDiverged,
         ) as e:

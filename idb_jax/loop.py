@@ -13,6 +13,7 @@ last good checkpoint), and a policy gradient stuck at exactly zero warns with
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 import warnings
@@ -27,7 +28,7 @@ import numpy as np
 from idb_jax import sharding
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import heuristic_test_returns
-from idb_jax.sweep import check_sweep, make_sweep
+from idb_jax.sweep import Sweep, check_sweep, make_sweep
 from idb_jax.trainer import STATE_PARTS, Trainer, TrainState
 
 
@@ -183,6 +184,19 @@ def _chunk_rows(
     return rows, env_steps
 
 
+def _history_logs(history: History, settings: int) -> tuple[list[dict], list[dict]]:
+    """The metric rows and evaluation rows of everything ``history`` holds, as the run logged
+    them chunk by chunk (the same sums in the same order, so the same bytes)."""
+    metrics = history.metric_arrays(history.iterations)
+    rows = _chunk_rows(metrics, 0, 0.0, history.iterations, settings)[0] if metrics else []
+    env_steps = {r["iteration"]: r["env_steps"] for r in rows}
+    evaluations = [
+        _evaluation_row(i, env_steps.get(i, 0.0), test_return, settings)
+        for i, test_return in zip(history.eval_iteration, history.test_return, strict=True)
+    ]
+    return rows, evaluations
+
+
 def train(
     cfg: TrainConfig,
     progress_fn: Callable[[int, dict[str, Any]], None] | None = None,
@@ -193,6 +207,7 @@ def train(
     tensorboard: bool = False,
     devices: list | None = None,
     sweep: dict[str, Any] | None = None,
+    allow_config_change: bool = False,
 ) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds in one program.
 
@@ -206,13 +221,19 @@ def train(
     call also gets ``compile_seconds``, the time spent compiling the training chunk.
     ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
     ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
-    checkpoint and ends where an uninterrupted run would. ``devices``: spread the seeds (or the
-    input sequences) over these devices (default: all; ``idb_jax.sharding``). ``trainer``: a
-    ``Trainer`` of ``cfg`` to run (a subclass, say); train runs ``trainer.with_placement(plan)``
-    for the devices' plan, which is the trainer itself on one device. A NaN or inf in a metric
-    or a parameter stops the run with ``TrainingDiverged``, naming the iteration and the
-    quantity; the run folder keeps the last good checkpoint. No figures are drawn:
-    ``idb_jax.plot.plot_run(run_dir)`` draws the learning curve of the folder.
+    checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
+    checkpoint's history where they are damaged). A resume with a config (or input data) other
+    than the checkpoint's is refused unless ``allow_config_change`` (the changes are then
+    recorded in the run folder; ``idb_jax.runs.resume_changes``); without ``resume``,
+    ``run_dir`` must not hold a run. The run holds the folder's lock while it runs
+    (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
+    spread the seeds (or the input sequences) over these devices (default: all;
+    ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say);
+    train runs ``trainer.with_placement(plan)`` for the devices' plan, which is the trainer
+    itself on one device. A NaN or inf in a metric or a parameter stops the run with
+    ``TrainingDiverged``, naming the iteration and the quantity; the run folder keeps the last
+    good checkpoint. No figures are drawn: ``idb_jax.plot.plot_run(run_dir)`` draws the
+    learning curve of the folder.
     """
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
@@ -227,15 +248,42 @@ def train(
         from idb_jax.runs import check_resume
 
         check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
+    elif run_dir is not None:
+        from idb_jax.runs import check_new_run_dir
+
+        check_new_run_dir(Path(run_dir))  # before anything touches it (again under the lock)
     start_time = time.perf_counter()
     members = make_sweep(cfg, sweep)
     placement = sharding.plan(cfg, devices, members.size)
     # A new trainer checks the environment's parameters here.
     trainer = Trainer(cfg, placement) if trainer is None else trainer.with_placement(placement)
     if run_dir is not None:
-        from idb_jax.runs import check_writable
+        from idb_jax.runs import check_writable, lock_run
 
-        check_writable(Path(run_dir))  # and its checkpoints/, before the program compiles
+        run_dir = Path(run_dir)
+        check_writable(run_dir)  # and its checkpoints/, before the program compiles
+    with lock_run(run_dir) if run_dir is not None else contextlib.nullcontext():
+        return _train(
+            cfg, trainer, placement, members, start_time, progress_fn, run_dir, resume,
+            checkpoint_every, tensorboard, allow_config_change, bool(sweep),
+        )  # fmt: skip
+
+
+def _train(
+    cfg: TrainConfig,
+    trainer: Trainer,
+    placement: sharding.Plan,
+    members: Sweep,
+    start_time: float,
+    progress_fn: Callable[[int, dict[str, Any]], None] | None,
+    run_dir: Path | None,
+    resume: bool,
+    checkpoint_every: int,
+    tensorboard: bool,
+    allow_config_change: bool,
+    swept: bool,
+) -> TrainResult:
+    """``train``'s run, its arguments checked and its run folder (if any) locked."""
 
     def member(values: dict[str, jax.Array]) -> Trainer:
         return trainer.with_swept(values) if values else trainer
@@ -248,16 +296,22 @@ def train(
     # On several hosts the seed axis spans processes: gather it everywhere to log it.
     fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
 
-    writer = checkpoints = None
+    writer = checkpoints = record = None
+    changes: dict[str, tuple[Any, Any]] = {}
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
-        from idb_jax.runs import RunWriter
+        from idb_jax.runs import RunWriter, check_new_run_dir, resume_changes, run_record
 
-        run_dir = Path(run_dir)
         # config.json records the physics backend that "auto" chose (a resume elsewhere then
         # refuses "c" without a CPU instead of silently switching engines).
         physics = getattr(trainer.env, "physics", None)
         recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
+        input_data = trainer.env.input_data(trainer.env_params)
+        if resume:  # under the lock: the checkpoint it reads cannot change meanwhile
+            changes = resume_changes(run_dir, recorded, input_data, allow_config_change)
+        else:  # again, under the lock: no other run can claim it meanwhile
+            check_new_run_dir(run_dir)
+        record = run_record(recorded, input_data)
         writer = RunWriter(run_dir, recorded, tensorboard=tensorboard, sweep=members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
@@ -304,12 +358,16 @@ def train(
                 f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
             )
         history.add_evaluation(0, first_test)
+    env_steps = 0.0
     if writer is not None:
-        writer.start(heuristics, history.iterations if resume else None)
-        if not resume:
+        if resume:
+            rows, evaluations = _history_logs(history, len(members.settings))
+            writer.start(heuristics, (history.iterations, rows, evaluations), changes)
+            env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
+        else:
+            writer.start(heuristics)
             writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
-            checkpoints.save(0, state, history.arrays())
-    env_steps = sum(float(np.mean(v.sum(1))) for v in history.metrics.get("env_steps", []))
+            checkpoints.save(0, state, history.arrays(), record)
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
     stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
@@ -338,7 +396,7 @@ def train(
                 where = ""
                 if checkpoints is not None:
                     if checkpoints.latest() != first:
-                        checkpoints.save(first, state, history.arrays())
+                        checkpoints.save(first, state, history.arrays(), record)
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
                 raise TrainingDiverged(
                     f"training diverged at iteration {first + offset + 1} ({which(index)}): "
@@ -350,7 +408,7 @@ def train(
             stalls.add({k: v[:, :span] for k, v in metrics.items()})
             stalled = stalls.warning()
             if stalled is not None and not stalls.warned:
-                warnings.warn(stalled, PolicyStalledWarning, stacklevel=2)
+                warnings.warn(stalled, PolicyStalledWarning, stacklevel=3)  # train()'s caller
                 stalls.warned = True
             rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
@@ -358,7 +416,7 @@ def train(
                     rows, _evaluation_row(done, env_steps, test_returns, len(members.settings))
                 )
                 if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
-                    checkpoints.save(done, new_state, history.arrays())
+                    checkpoints.save(done, new_state, history.arrays(), record)
             state = new_state
             if progress_fn is not None:
                 summary = {k: float(np.mean(v[:, : done - first])) for k, v in metrics.items()}
@@ -386,7 +444,7 @@ def train(
         evaluations["test_return"] = evaluations["test_return"][0]
         params = jax.tree.map(lambda x: x[0], params)
     return TrainResult(
-        params, metrics, evaluations, heuristics, state, run_dir, members if sweep else None
+        params, metrics, evaluations, heuristics, state, run_dir, members if swept else None
     )
 
 

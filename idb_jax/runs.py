@@ -13,19 +13,30 @@
         checkpoints/        orbax checkpoints (train state + history), see checkpoint.py
         plots/              learning_curve.png (python -m idb_jax.plot RUN for more)
         tensorboard/        when asked for
+        config_changes.jsonl  what a resume with --allow-config-change changed, and when
+        .lock               the lock a run holds on its folder while it runs (``lock_run``)
 
 Metric means are over seeds; per-seed histories live in the checkpoints. Every file is
-rewritten atomically or appended line by line, and a resumed run first cuts the logs back to
-its checkpoint, so they never hold iterations the train state does not.
+rewritten atomically or appended line by line. A resumed run first rewrites the logs from its
+checkpoint's history, so they never hold iterations the train state does not, and a log that
+does not match that history (a damaged line, say) is kept beside it as ``NAME.damaged``
+before it is rebuilt. A new run never writes into a folder that holds a run, and one process
+at a time writes a run folder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import itertools
 import json
+import os
+import threading
 import time
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +52,23 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "heuristics.json",
     "sweep.json",
 )
+CONFIG_CHANGES, LOCK = "config_changes.jsonl", ".lock"
+
+RESUME_MAY_CHANGE = ("num_iterations", "physics_threads", "unroll", "early_exit")
+"""The fields a resume may change without ``allow_config_change``: ``num_iterations`` extends
+the run (never below what is done), and the others set only how fast it runs (the C physics'
+host threads, the rollout loop's unroll, stopping a batch once its episodes ended), never
+what it computes. Every other field defines the experiment (``physics`` among them: it
+chooses the simulator)."""
+
+
+class DamagedLogWarning(UserWarning):
+    """A log line is damaged (not a complete JSON row): it is skipped, or, on resume, the log
+    is rebuilt from the checkpoint and the damaged file kept beside it."""
+
+
+class RunFolderInUse(RuntimeError):
+    """Another process holds the run folder's lock: it is training into that folder."""
 
 
 def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = False) -> Path:
@@ -70,6 +98,75 @@ def default_run_dir(cfg: TrainConfig, root: str | Path = "runs", sweep: bool = F
     raise AssertionError("unreachable: the suffixes never end")
 
 
+def run_files(path: Path) -> list[str]:
+    """The files of a run that ``path`` holds (its checkpoints among them): what a new run
+    writing there would overwrite."""
+    names = (CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP)
+    found = [name for name in names if (path / name).exists()]
+    checkpoints = path / "checkpoints"
+    if checkpoints.is_dir() and any(not p.name.startswith(".") for p in checkpoints.iterdir()):
+        found.append("checkpoints/")
+    return found
+
+
+def check_new_run_dir(path: Path) -> None:
+    """A new run never overwrites one: ``FileExistsError`` when ``path`` holds a run."""
+    found = run_files(path)
+    if found:
+        raise FileExistsError(
+            f"the run folder {path} already holds a run ({', '.join(found)}), and a new run "
+            f"never overwrites one: continue it with --resume {path} (in Python: train(..., "
+            f"resume=True)), or choose another folder (or delete this one first)"
+        )
+
+
+_HELD: dict[tuple[Path, int], Any] = {}  # (folder, thread) -> its open lock file
+
+
+@contextlib.contextmanager
+def lock_run(path: str | Path) -> Iterator[None]:
+    """Hold the run folder's lock (``flock`` on ``RUN/.lock``) for the ``with`` block, or raise
+    ``RunFolderInUse`` at once when another process (or thread) holds it.
+
+    The operating system releases the lock when its process ends, however it ends, so a crash
+    never leaves a stale lock behind (the file stays; only the lock on it counts). The thread
+    that holds it may take it again (``train.py`` takes it, then ``train()``)."""
+    path = Path(path)
+    key = (path.resolve(), threading.get_ident())
+    if key in _HELD:
+        yield
+        return
+    try:
+        file = open(path / LOCK, "a+")  # noqa: SIM115 (held until the block ends)
+    except OSError as e:
+        raise PermissionError(
+            f"cannot write the run folder {path}: {e.strerror or e}; choose a writable folder "
+            f"with --run-dir (or --runs-root)"
+        ) from None
+    try:
+        fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        file.seek(0)
+        holder = file.read().strip()
+        file.close()
+        pid = f" (pid {holder})" if holder.isdigit() else ""
+        raise RunFolderInUse(
+            f"the run folder {path} is in use by another process{pid}, which is training into "
+            f"it; two runs must never write one folder. Wait for it to end (or stop it) and "
+            f"resume then, or choose another folder"
+        ) from None
+    file.seek(0)
+    file.truncate()
+    file.write(f"{os.getpid()}\n")  # for the message above, in the next process that tries
+    file.flush()
+    _HELD[key] = file
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        file.close()  # releases the lock
+
+
 def check_writable(path: Path) -> None:
     """Fail now, not after hours of training, when the run folder or its ``checkpoints/``
     cannot be written: one ``PermissionError`` line naming the folder."""
@@ -87,6 +184,26 @@ def check_writable(path: Path) -> None:
             ) from None
 
 
+def run_record(cfg: TrainConfig, input_data: dict[str, Any]) -> dict[str, Any]:
+    """What each checkpoint records of the run that wrote it (``Checkpointer.save``): the
+    config (the physics backend resolved) and the fingerprints of the environment's input
+    data (``InputDrivenEnv.input_data``)."""
+    return {"config": cfg.to_dict(), "input_data": input_data}
+
+
+def config_changes(before: dict[str, Any], after: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """``{field: (before, after)}`` for the fields a resume must not change silently (all
+    but ``RESUME_MAY_CHANGE``); ``before`` is ``TrainConfig.to_dict`` of a config, as JSON
+    gives it back (a field it lacks, added by a later version, counts as its default)."""
+    new, defaults = after.to_dict(), TrainConfig().to_dict()
+    old = {k: before.get(k, defaults[k]) for k in new}
+    return {k: (old[k], new[k]) for k in new if old[k] != new[k] and k not in RESUME_MAY_CHANGE}
+
+
+def describe_changes(changes: dict[str, tuple[Any, Any]]) -> str:
+    return ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changes.items())
+
+
 def check_resume(path: Path, num_iterations: int) -> int:
     """The iterations the run in ``path`` has done (its latest checkpoint, which ``--resume``
     continues from). A resume may keep ``num_iterations`` or raise it (to extend a finished
@@ -99,7 +216,11 @@ def check_resume(path: Path, num_iterations: int) -> int:
     finally:
         checkpoints.close()
     if done is None:
-        raise FileNotFoundError(f"cannot resume {path}: its checkpoints/ holds no checkpoint")
+        raise FileNotFoundError(
+            f"cannot resume {path}: its checkpoints/ holds no checkpoint (the run stopped before "
+            f"its first one); start it again in another folder, e.g. python train.py --config "
+            f"{path / CONFIG}"
+        )
     if num_iterations < done:
         raise ValueError(
             f"cannot resume {path} with num_iterations={num_iterations}: it has done {done} "
@@ -107,6 +228,65 @@ def check_resume(path: Path, num_iterations: int) -> int:
             f"extends the run), or start a new run"
         )
     return done
+
+
+def resume_changes(
+    path: Path,
+    cfg: TrainConfig,
+    input_data: dict[str, Any],
+    allow_config_change: bool = False,
+) -> dict[str, tuple[Any, Any]]:
+    """What resuming the run in ``path`` with ``cfg`` and ``input_data`` (the environment's,
+    ``InputDrivenEnv.input_data``) changes of what its latest checkpoint recorded: ``{field:
+    (before, after)}``, and ``{"input_data.NAME": (before, after)}`` for input data whose
+    fingerprint changed (a trace folder edited since, or a relative path that now names
+    another folder).
+
+    Any such change, made by a flag or by editing config.json, is refused with a
+    ``ValueError`` unless ``allow_config_change``: a resume continues the same experiment, and
+    only ``RESUME_MAY_CHANGE`` may differ. A checkpoint of a version that recorded nothing is
+    checked against config.json."""
+    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
+
+    checkpoints = Checkpointer(path / "checkpoints")
+    try:
+        done, record = checkpoints.latest(), checkpoints.record()
+    finally:
+        checkpoints.close()
+    if record is not None:
+        before, source = record["config"], f"its checkpoint of iteration {done}"
+    elif (path / CONFIG).is_file():
+        before, source = json.loads((path / CONFIG).read_text()), CONFIG
+    else:
+        return {}
+    changes = config_changes(before, cfg)
+    changed = describe_changes(changes)
+    for name, now in input_data.items():
+        then = (record or {}).get("input_data", {}).get(name)
+        if then is None:
+            continue
+        if then["sha256"] != now["sha256"]:
+            changes[f"input_data.{name}"] = (then, now)
+            changed += (", " if changed else "") + (
+                f"the files of {name} ({then['path']}, sha256 {then['sha256'][:12]}...; now "
+                f"{now['path']}, sha256 {now['sha256'][:12]}...), on which the earlier "
+                f"iterations trained or tested"
+            )
+        elif then["path"] != now["path"]:
+            warnings.warn(
+                f"resuming {path}: {name} is now {now['path']} (it was {then['path']}); its "
+                f"files are the same (sha256 {now['sha256'][:12]}...), so the run goes on",
+                stacklevel=2,
+            )
+    if changes and not allow_config_change:
+        raise ValueError(
+            f"cannot resume {path}: it differs from what {source} recorded in {changed}. A "
+            f"resume continues the same experiment; only {', '.join(RESUME_MAY_CHANGE)} may "
+            f"change. Undo the change (in config.json, the flags or the data), start a new run, "
+            f"or pass --allow-config-change (in Python: train(..., allow_config_change=True)) "
+            f"to continue with it anyway, recorded in {path / CONFIG_CHANGES}"
+        )
+    return changes
 
 
 class RunWriter:
@@ -135,12 +315,18 @@ class RunWriter:
             self.tb = SummaryWriter(str(self.path / "tensorboard"))
         self._columns: list[str] | None = None
 
-    def start(self, heuristics: dict[str, np.ndarray], resume_iteration: int | None) -> None:
-        """A new run writes its config and heuristics; a resumed one cuts its logs back."""
-        if resume_iteration is None:
+    def start(
+        self,
+        heuristics: dict[str, np.ndarray],
+        resumed: tuple[int, list[dict[str, Any]], list[dict[str, Any]]] | None = None,
+        changes: dict[str, tuple[Any, Any]] | None = None,
+    ) -> None:
+        """A new run writes its config and heuristics. A resumed one, ``resumed=(iteration,
+        metric rows, evaluation rows)`` (the logs of its checkpoint's history, ``iteration``
+        iterations), rewrites its logs to those rows (``_restore_log``) and records the
+        ``changes`` to its config that ``--allow-config-change`` let through."""
+        if resumed is None:
             self.cfg.save(self.path / CONFIG)
-            for name in (METRICS, METRICS_CSV, EVALUATIONS, SWEEP):
-                (self.path / name).unlink(missing_ok=True)
             if self.sweep is not None:
                 write_atomic(self.path / SWEEP, json.dumps(self.sweep, indent=2) + "\n")
         else:
@@ -149,21 +335,51 @@ class RunWriter:
                     f"{self.path} was run with sweep {read_sweep(self.path)}; resume it with "
                     f"the same sweep, not {self.sweep}"
                 )
+            iteration, rows, evaluations = resumed
+            if changes:
+                change = {"iteration": iteration, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                change["changes"] = {k: {"before": a, "after": b} for k, (a, b) in changes.items()}
+                with open(self.path / CONFIG_CHANGES, "a") as f:
+                    f.write(json.dumps(change) + "\n")
             self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
-            self._truncate(resume_iteration)
+            self._columns = list(rows[0]) if rows else None
+            self._restore_log(METRICS, _jsonl(rows), iteration)
+            self._restore_log(METRICS_CSV, _csv(rows, self._columns) if rows else "", iteration)
+            self._restore_log(EVALUATIONS, _jsonl(evaluations), iteration)
         scores = {
             k: {"mean": float(v.mean()), "std": float(v.std())} for k, v in heuristics.items()
         }
         write_atomic(self.path / HEURISTICS, json.dumps(scores, indent=2) + "\n")
 
-    def _truncate(self, iteration: int) -> None:
-        kept = {}
-        for name in (METRICS, EVALUATIONS):
-            kept[name] = [r for r in read_jsonl(self.path / name) if r["iteration"] <= iteration]
-            write_atomic(self.path / name, "".join(json.dumps(r) + "\n" for r in kept[name]))
-        rows = kept[METRICS]
-        self._columns = list(rows[0]) if rows else None
-        write_atomic(self.path / METRICS_CSV, _csv(rows, self._columns) if rows else "")
+    def _restore_log(self, name: str, text: str, iteration: int) -> None:
+        """Make the log ``name`` hold ``text``, what the checkpoint of ``iteration`` says it
+        held. A log that starts with it is cut back (its rows past the checkpoint are done
+        again); any other is damaged or was changed, and is kept as ``NAME.damaged`` (a
+        ``DamagedLogWarning`` says which line and where the copy is) before it is rebuilt."""
+        file, expected = self.path / name, text.encode()
+        current = file.read_bytes() if file.exists() else b""
+        if current.startswith(expected):
+            if current != expected:
+                write_atomic(file, text)
+            return
+        # A log that does not start with the text differs from it in some line (or lacks it).
+        old, new = current.split(b"\n"), expected.split(b"\n")
+        line = next(i for i, (a, b) in enumerate(zip(old, new, strict=False)) if a != b) + 1
+        damaged = name.endswith(".jsonl") and line in _scan_jsonl(file)[1]
+        if current:
+            kept = _free_name(self.path, f"{name}.damaged")
+            os.replace(file, kept)
+            where = f"the file as it was is kept as {kept}"
+        else:
+            where = "the file was missing or empty"
+        what = "is damaged (not a complete JSON row)" if damaged else "differs from it"
+        write_atomic(file, text)
+        warnings.warn(
+            f"{file}, line {line} {what}: rebuilt the log from the checkpoint of iteration "
+            f"{iteration}, which holds the history of every row up to it; {where}",
+            DamagedLogWarning,
+            stacklevel=3,
+        )
 
     def log(self, rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
         """Append one chunk: its per-iteration ``rows`` and the evaluation that ends it."""
@@ -193,6 +409,19 @@ class RunWriter:
             self.tb.close()
 
 
+def _free_name(folder: Path, name: str) -> Path:
+    """``folder / name``, or with the first free suffix ``-2``, ``-3``, ...: never an existing
+    file, which may be an earlier copy of a damaged log."""
+    for suffix in itertools.chain([""], (f"-{i}" for i in itertools.count(2))):
+        if not (folder / f"{name}{suffix}").exists():
+            return folder / f"{name}{suffix}"
+    raise AssertionError("unreachable: the suffixes never end")
+
+
+def _jsonl(rows: list[dict[str, Any]]) -> str:
+    return "".join(json.dumps(r) + "\n" for r in rows)
+
+
 def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     out = io.StringIO()
     # A run resumed from an older version keeps its columns (a metric added since is in the
@@ -203,16 +432,40 @@ def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return out.getvalue()
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The complete lines of a JSON-lines log (a line torn by a crash is dropped)."""
+def _scan_jsonl(path: Path) -> tuple[list[dict[str, Any]], list[int]]:
+    """The rows of a JSON-lines log and the numbers of its damaged lines: complete lines that
+    are no JSON row (an object with an iteration). A last line without its newline is neither:
+    a crash tore it, or it is being written."""
     if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
+        return [], []
+    rows, damaged = [], []
+    *lines, _torn = path.read_bytes().split(b"\n")
+    for number, line in enumerate(lines, start=1):
         try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
+            row = json.loads(line)
+        except ValueError:  # not JSON, or not text
+            row = None
+        if isinstance(row, dict) and "iteration" in row:
+            rows.append(row)
+        else:
+            damaged.append(number)
+    return rows, damaged
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The rows of a JSON-lines log. A damaged line is skipped with a ``DamagedLogWarning``
+    naming the file and the line (every other row is kept); a last line torn by a crash is
+    dropped."""
+    rows, damaged = _scan_jsonl(path)
+    if damaged:
+        lines = ", ".join(map(str, damaged))
+        warnings.warn(
+            f"{path}, line{'s' if len(damaged) > 1 else ''} {lines}: damaged (not a complete "
+            f"JSON row), skipped; the other {len(rows)} rows are read. python train.py "
+            f"--resume {path.parent} rebuilds the log from the run's latest checkpoint",
+            DamagedLogWarning,
+            stacklevel=2,
+        )
     return rows
 
 

@@ -2,9 +2,11 @@
 persistent compilation cache for the whole session: many tests build the same tiny programs (in
 separate Trainers, xdist workers and subprocesses), and each is compiled once per session."""
 
+import contextlib
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # The tests' programs are tiny: running them takes microseconds, compiling them (LLVM's
 # optimization passes) is the suite's cost. Optimization level 0 compiles them about twice as
@@ -22,6 +24,22 @@ import pytest  # noqa: E402
 
 import envs.mjx.physics  # noqa: E402, F401
 from idb_jax import TrainConfig  # noqa: E402
+
+COMPILES = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, _secs, **kw: (
+        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+@contextlib.contextmanager
+def no_compilation():
+    """Asserts that XLA compiled nothing in the block: its error came before any work."""
+    before = len(COMPILES)
+    yield
+    assert len(COMPILES) == before, "the error came only after XLA compiled something"
+
 
 TINY_ENVS = {
     "grid_world_1d": {"horizon": 12},
@@ -79,3 +97,13 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     if os.environ.get(_OWN_CACHE) == str(os.getpid()):
         shutil.rmtree(os.environ[_CACHE_VAR], ignore_errors=True)
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` and its bytes, but the run lock's (``idb_jax.runs.LOCK``):
+    taking the lock, as a refused resume does first, writes the holder's pid there."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }

@@ -3,7 +3,6 @@ problem and what is allowed, and it comes before any long work (no XLA compilati
 started when it is raised)."""
 
 import ast
-import contextlib
 import json
 import math
 import os
@@ -14,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from jax import monitoring
 
 import envs
 import envs.abr
@@ -26,22 +24,9 @@ from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckp
 from idb_jax.config import field_types
 from idb_jax.runs import check_writable
 from idb_jax.trainer import TrainingDiverged
-from tests.conftest import TINY_ENVS, tiny_config
+from tests.conftest import TINY_ENVS, no_compilation, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
-COMPILES = []
-monitoring.register_event_duration_secs_listener(
-    lambda event, _secs, **kw: (
-        COMPILES.append(event) if event == "/jax/core/compile/backend_compile_duration" else None
-    )
-)
-
-
-@contextlib.contextmanager
-def no_compilation():
-    before = len(COMPILES)
-    yield
-    assert len(COMPILES) == before, "the error came only after XLA compiled something"
 
 
 def lb_inputs(arrival, size):
@@ -160,6 +145,25 @@ CASES = [
      r"^max_grad_norm must be > 0 or None \(no clipping\), got -1.0"),
     ("max-grad-norm-zero", lambda p: TrainConfig(max_grad_norm=0.0), ValueError,
      r"^max_grad_norm must be > 0 or None \(no clipping\), got 0.0"),
+    # Issue 30: silent wrong results.
+    ("preset-not-applied", lambda p: TrainConfig(preset="abr"), ValueError,
+     r"^preset='abr' is the settings of env 'abr', but env='load_balance': the preset field "
+     r"only records where a config's values came from and sets none of them\. Start from the "
+     r"preset with idb_jax.from_preset\('abr', ...\) or train.py --preset abr"),
+    ("preset-in-config-file", lambda p: config_file(p, preset="abr"), ValueError,
+     r"c.json: preset='abr' is the settings of env 'abr', but env='load_balance'"),
+    ("abr-tiny-bandwidth",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1e-10\n1 1e-10\n"})(), ValueError,
+     r"a.txt: trace: bandwidth_mbps\[0\] = 1e-10 is below 1e-06 Mbps; a sample is 0 \(an "
+     r"outage\) or at least 1e-06 Mbps"),
+    ("abr-bandwidth-underflows-float32",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1e-300\n1 1e-300\n"})(), ValueError,
+     r"a.txt: trace: bandwidth_mbps\[0\] = 1e-300 is below 1e-06 Mbps"),
+    ("abr-trace-too-slow",
+     lambda p: abr_with_traces(p, {"a.txt": "0 2e-5\n1 2e-5\n"})(), ValueError,
+     r"a.txt: trace: one period of the trace \(2 s, after which it repeats\) delivers 4e-05 "
+     r"Mbit; it must deliver at least 0.0001 Mbit \(a mean of 5e-05 Mbps over this period\), "
+     r"or a video would take more repeats of the trace to download than the trace clock counts"),
 ]  # fmt: skip
 
 
@@ -408,12 +412,14 @@ def test_nan_at_iteration_0(tmp_path):
 
 
 def test_checkpoint_of_another_config(tmp_path):
+    """With --allow-config-change (without it, the change itself is refused first)."""
     cfg = tiny_config(num_iterations=2, eval_every=2)
     train(cfg, run_dir=tmp_path / "r")
+    resume = {"run_dir": tmp_path / "r", "resume": True, "allow_config_change": True}
     with pytest.raises(CheckpointMismatch, match=r"does not match this config: array \d+"):
-        train(cfg.replace(hidden_sizes=(8, 8)), run_dir=tmp_path / "r", resume=True)
+        train(cfg.replace(hidden_sizes=(8, 8)), **resume)
     with pytest.raises(CheckpointMismatch, match=r"holds \d+ arrays but this config"):
-        train(cfg.replace(baseline="multi"), run_dir=tmp_path / "r", resume=True)
+        train(cfg.replace(baseline="multi"), **resume)
 
 
 def test_resume_changed_config(tmp_path, capsys):
@@ -421,10 +427,53 @@ def test_resume_changed_config(tmp_path, capsys):
     (tmp_path / "r" / "checkpoints").mkdir()
     with no_compilation():
         assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
-    assert "only --num-iterations may change, but these differ: gamma" in capsys.readouterr().err
+    assert re.search(
+        r"only --num-iterations, --physics-threads, --unroll, --early-exit may change, but these "
+        r"differ: gamma \(0.995 -> 0.9\) \(pass --allow-config-change to continue with them "
+        r"anyway, recorded in the run folder\)",
+        capsys.readouterr().err,
+    )
 
 
 def test_env_kwargs_not_json(capsys):
     with no_compilation(), pytest.raises(SystemExit):
         cli.main(["--env-kwargs", "{num_jobs: 3}"])
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
+
+
+def test_preset_env_overridden(tmp_path, capsys):
+    """--preset abr --env load_balance recorded preset abr for a load_balance run."""
+    file = tmp_path / "c.json"
+    with no_compilation(), pytest.raises(SystemExit) as exit:
+        cli.main(["--preset", "abr", "--env", "load_balance", "--save-config", str(file)])
+    assert exit.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())  # tyro wraps the message in a box
+    assert "preset='abr' is the settings of env 'abr', but env='load_balance'" in err
+    assert not file.exists()
+
+
+def test_evaluate_nan_params():
+    """evaluate() of parameters holding NaN or inf (before: a score, -101.5, without a word) is
+    an error naming the first such array, before any rollout."""
+    import jax
+
+    from idb_jax.normalization import RunningStats
+
+    cfg = tiny_config()
+    trainer = Trainer(cfg)
+    size = trainer.spec.obs_size
+    policy_params = trainer.policy_net.init(jax.random.key(0), np.zeros(size, np.float32))
+    obs_stats = RunningStats.create(size)
+    for bad in (np.nan, np.inf):
+        broken = jax.tree.map(lambda x, bad=bad: np.full_like(x, bad), policy_params)
+        with no_compilation(), pytest.raises(ValueError) as raised:
+            idb_jax.evaluate(cfg, (broken, obs_stats))
+        assert re.fullmatch(
+            r"evaluate: params \(policy_params\) hold NaN or inf at policy_params\['params'\]"
+            r"\['MLP_0'\]\['Dense_0'\]\['bias'\]: a policy with non-finite parameters has no "
+            r"meaningful score .*",
+            str(raised.value),
+        ), str(raised.value)
+    stats = obs_stats.replace(mean=np.full(size, np.nan, np.float32))
+    with no_compilation(), pytest.raises(ValueError, match=r"NaN or inf at obs_stats.mean: "):
+        idb_jax.evaluate(cfg, (policy_params, stats))

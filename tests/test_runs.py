@@ -4,9 +4,11 @@ sharding over devices."""
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -20,7 +22,7 @@ from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.plot import plot_run
 from idb_jax.runs import load_run, read_jsonl
 from idb_jax.trainer import TrainingDiverged
-from tests.conftest import tiny_config
+from tests.conftest import no_compilation, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +70,7 @@ def test_a_run_folder_holds_config_logs_checkpoints_and_a_plot(finished_run):
 
 
 def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
-    finished_run, tmp_path
+    finished_run, tmp_path, recwarn
 ):
     path, cfg, result = finished_run
     copy = tmp_path / "copy"
@@ -82,12 +84,20 @@ def test_resume_from_an_earlier_checkpoint_ends_where_the_uninterrupted_run_did(
     )
     assert (copy / "metrics.jsonl").read_text() == (path / "metrics.jsonl").read_text()
     assert (copy / "evaluations.jsonl").read_text() == (path / "evaluations.jsonl").read_text()
+    # logs that hold the checkpoint's history are cut back to it, not rebuilt
+    assert not [w for w in recwarn if "rebuilt the log" in str(w.message)]
+    assert not list(copy.glob("*.damaged*"))
 
 
 def test_resuming_with_another_config_is_refused(finished_run):
+    """Refused as a change of the config; and, when the user lets the config change, because
+    the checkpoint does not fit it."""
     path, cfg, _ = finished_run
+    other = cfg.replace(hidden_sizes=(32, 8))
+    with pytest.raises(ValueError, match=r"cannot resume .* hidden_sizes \(\[16, 8\] -> "):
+        train(other, run_dir=path, resume=True)
     with pytest.raises(CheckpointMismatch, match="does not match this config"):
-        train(cfg.replace(hidden_sizes=(32, 8)), run_dir=path, resume=True)
+        train(other, run_dir=path, resume=True, allow_config_change=True)
 
 
 class PoisonedUpdate(Trainer):
@@ -199,7 +209,9 @@ def test_cli_compare_refuses_bad_baselines_before_any_work(tmp_path, capsys, fla
 def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
     path, _, _ = finished_run
     assert cli.main(["--resume", str(path), "--learning-rate", "0.5"]) == 2
-    assert "only --num-iterations may change" in capsys.readouterr().err
+    assert "only --num-iterations, --physics-threads, --unroll, --early-exit may change" in (
+        capsys.readouterr().err
+    )
 
 
 def test_cli_bad_values_fail_before_any_work(tmp_path, capsys):
@@ -271,6 +283,132 @@ def test_resume_more_iterations(finished_run, tmp_path, capsys):
     assert sorted(int(p.name) for p in (short / "checkpoints").iterdir()) == [4, 6]
 
 
+def test_damaged_log_line(finished_run, tmp_path, recwarn):
+    """Issue 30's case at a small scale: on a finished run, the last checkpoint removed and a
+    line before the one left (line 2 of 6) cut to 25 characters. The plots' load_run skips
+    that line alone and says so; train.py --resume rebuilds the logs from the checkpoint's
+    history (before, every row after the damaged line was lost, in the jsonl and the csv) and
+    keeps the damaged file."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "damaged", drop_checkpoints=(6,))
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines(keepends=True)
+    lines[1] = lines[1][:25] + "\n"
+    (run_dir / "metrics.jsonl").write_text("".join(lines))
+    damaged = (run_dir / "metrics.jsonl").read_bytes()
+    run = load_run(run_dir)
+    assert run["metrics"]["iteration"].tolist() == [1, 3, 4, 5, 6]
+    assert [str(w.message) for w in recwarn] == [
+        f"{run_dir / 'metrics.jsonl'}, line 2: damaged (not a complete JSON row), skipped; "
+        f"the other 5 rows are read. python train.py --resume {run_dir} rebuilds the log from "
+        f"the run's latest checkpoint"
+    ]
+    recwarn.clear()
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 0
+    for name in ("metrics.jsonl", "metrics.csv", "evaluations.jsonl"):
+        assert (run_dir / name).read_text() == (path / name).read_text(), name
+    kept = run_dir / "metrics.jsonl.damaged"
+    assert kept.read_bytes() == damaged
+    assert [str(w.message) for w in recwarn if "rebuilt" in str(w.message)] == [
+        f"{run_dir / 'metrics.jsonl'}, line 2 is damaged (not a complete JSON row): rebuilt the "
+        f"log from the checkpoint of iteration 4, which holds the history of every row up to "
+        f"it; the file as it was is kept as {kept}"
+    ]
+    assert sorted(p.name for p in run_dir.glob("*.damaged*")) == ["metrics.jsonl.damaged"]
+
+
+def test_run_dir_holds_a_run(finished_run, tmp_path, capsys):
+    """--run-dir naming a finished run without --resume (before, it deleted the run's logs and
+    checkpoints and started over there) is refused before any work, from train.py and from
+    train(), and nothing in the folder changes."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "r")
+    before = snapshot(run_dir)
+    with no_compilation():
+        assert cli.main([*TINY_FLAGS, "--num-iterations", "5", "--run-dir", str(run_dir)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: the run folder .*/r already holds a run \(config.json, "
+        r"metrics.jsonl, metrics.csv, evaluations.jsonl, heuristics.json, checkpoints/\), and "
+        r"a new run never overwrites one: continue it with --resume .*/r \(in Python: "
+        r"train\(..., resume=True\)\), or choose another folder \(or delete this one first\)\n",
+        capsys.readouterr().err,
+    )
+    with no_compilation(), pytest.raises(FileExistsError, match=r"already holds a run"):
+        train(cfg, run_dir=run_dir)
+    assert snapshot(run_dir) == before
+
+
+def test_a_running_train_holds_its_run_folder_lock(finished_run, tmp_path):
+    """While train() writes a run folder, nothing else can take the folder's lock (tried from
+    another thread, which opens the lock file anew as another process would); it is free
+    again once train() has returned, or raised."""
+    from idb_jax.runs import RunFolderInUse, lock_run
+
+    _, cfg, _ = finished_run
+    run_dir, seen = tmp_path / "r", []
+
+    def try_lock(*args):
+        def other():
+            try:
+                with lock_run(run_dir):
+                    seen.append("free")
+            except RunFolderInUse as e:
+                seen.append(str(e))
+
+        thread = threading.Thread(target=other)
+        thread.start()
+        thread.join()
+
+    train(cfg, run_dir=run_dir, progress_fn=try_lock)
+    assert len(seen) == 3, seen  # one try per evaluation
+    assert all(f"{run_dir} is in use by another process (pid {os.getpid()})" in m for m in seen)
+    seen.clear()
+    with pytest.raises(CheckpointMismatch):  # raised inside the lock: two members, not one
+        train(cfg, run_dir=run_dir, resume=True, sweep={"learning_rate": [1e-3, 1e-2]})
+    try_lock()
+    assert seen == ["free"]
+
+
+def test_resume_edited_config(finished_run, tmp_path, capsys):
+    """Issue 30's case: config.json edited (test_seed, learning_rate, env_kwargs) and resumed
+    (before, it ran on, two experiments in one log). Refused before any work, naming each
+    change, and nothing changes; --allow-config-change goes on, says so on stdout and
+    records it in the run folder."""
+    path, cfg, _ = finished_run
+    run_dir = copy_run(path, tmp_path / "edited")
+    cfg.replace(test_seed=1, learning_rate=0.01, env_kwargs={"num_jobs": 12}).save(
+        run_dir / "config.json"
+    )
+    before = snapshot(run_dir)
+    with no_compilation():
+        assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*/edited: it differs from what its checkpoint of "
+        r"iteration 6 recorded in env_kwargs \(\{'num_jobs': 24\} -> \{'num_jobs': 12\}\), "
+        r"learning_rate \(0.001 -> 0.01\), test_seed \(12345 -> 1\)\. A resume continues the "
+        r"same experiment; only num_iterations, physics_threads, unroll, early_exit may "
+        r"change\. .* pass --allow-config-change .* recorded in .*/edited/config_changes.jsonl\n",
+        capsys.readouterr().err,
+    )
+    assert snapshot(run_dir) == before
+
+    # seed: a field that defines the run, though no compiled program depends on it
+    run_dir = copy_run(path, tmp_path / "allowed", drop_checkpoints=(6,))
+    cfg.replace(seed=5).save(run_dir / "config.json")
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
+    capsys.readouterr()
+    args = ["--resume", str(run_dir), "--progress", "none", "--allow-config-change"]
+    assert cli.main(args) == 0
+    assert (
+        f"resuming with a changed config (--allow-config-change): seed (0 -> 5); recorded in "
+        f"{run_dir / 'config_changes.jsonl'}"
+    ) in capsys.readouterr().out
+    [change] = read_jsonl(run_dir / "config_changes.jsonl")
+    assert change["iteration"] == 4 and change["changes"] == {"seed": {"before": 0, "after": 5}}
+    assert TrainConfig.load(run_dir / "config.json") == cfg.replace(seed=5)
+    # the checkpoints written since record the new config: a plain resume is one again
+    assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 0
+
+
 def test_checkpoint_every_2(finished_run, tmp_path, monkeypatch):
     """checkpoint_every=2 saves every second evaluation and the last iteration; a run killed
     after logging past its last checkpoint resumes from it (cutting the logs back) and ends
@@ -306,7 +444,7 @@ def test_sweeping_a_shape_field_is_refused_with_the_sweepable_list():
 SHARDING_CHECK = """
 import jax, numpy as np
 from idb_jax import train
-from tests.conftest import tiny_config
+from tests.conftest import no_compilation, snapshot, tiny_config
 assert len(jax.devices()) == 4
 for changes in (dict(num_seeds=4), dict(num_inputs=4, baseline="meta")):
     cfg = tiny_config(num_iterations=2, **changes)

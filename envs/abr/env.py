@@ -56,11 +56,13 @@ from envs.abr.traces import (
     MAX_TRACE_LEN,
     NORWAY_TRACE_DIR,
     Inputs,
+    TraceFolder,
     _as_inputs,
     _check_trace,
     _load_trace_banks,
     _sample_from_bank,
     load_chunk_bytes,
+    trace_folder,
 )
 from envs.base import InputDrivenEnv, where_done
 
@@ -105,6 +107,8 @@ class ABRParams:
     input_source: str = struct.field(pytree_node=False, default="train")
     train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    # (parameter, folder as given or "bundled: NAME", sha256 of its traces): ABR.input_data
+    trace_folders: tuple[tuple[str, str, str], ...] = struct.field(pytree_node=False, default=())
 
     @property
     def bitrates_mbps(self) -> jax.Array:
@@ -130,10 +134,12 @@ class ABRState:
 
 @functools.lru_cache(maxsize=8)
 def _trace_sets(
-    trace_dir: str, max_len: int | None, num_states: int, test_dir: str | None = None
+    folder: TraceFolder, max_len: int | None, num_states: int, test: TraceFolder | None = None
 ) -> dict[str, Any]:
-    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names."""
-    sets, train = _load_trace_banks(trace_dir, max_len, test_dir)
+    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names.
+    A folder is keyed by its path and the fingerprint of its files, so one edited since is
+    read again."""
+    sets, train = _load_trace_banks(folder.path, max_len, None if test is None else test.path)
     return {**sets, "synthetic": fit_synthetic(train, num_states)}
 
 
@@ -207,9 +213,14 @@ class ABR(InputDrivenEnv):
                 f"drain_quantum_s ({drain_quantum_s}) must not exceed buffer_cap_s "
                 f"({buffer_cap_s}): a wait could then empty the buffer"
             )
-        directory = NORWAY_TRACE_DIR if trace_dir is None else Path(trace_dir)
-        test_dir = None if test_trace_dir is None else str(Path(test_trace_dir).resolve())
-        sets = _trace_sets(str(directory.resolve()), max_trace_len, int(synthetic_states), test_dir)
+        folder = trace_folder(NORWAY_TRACE_DIR if trace_dir is None else trace_dir)
+        test = None if test_trace_dir is None else trace_folder(test_trace_dir)
+        sets = _trace_sets(folder, max_trace_len, int(synthetic_states), test)
+        # the bundled traces by name: their path is where this copy of envs is installed
+        shown = f"bundled: {NORWAY_TRACE_DIR.name}" if trace_dir is None else folder.path
+        folders = (("trace_dir", shown, folder.sha256),)
+        if test is not None:
+            folders += (("test_trace_dir", test.path, test.sha256),)
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),
@@ -232,7 +243,13 @@ class ABR(InputDrivenEnv):
             input_source=input_source,
             train_names=sets["train_names"],
             test_names=sets["test_names"],
+            trace_folders=folders,
         )
+
+    def input_data(self, params: ABRParams) -> dict[str, dict[str, str]]:
+        """The trace folders the inputs come from: ``trace_dir`` (training, and testing unless
+        ``test_trace_dir`` is given) and ``test_trace_dir``, each ``{"path", "sha256"}``."""
+        return {name: {"path": path, "sha256": sha} for name, path, sha in params.trace_folders}
 
     # --- inputs ---------------------------------------------------------------------------------
     def sample_inputs(self, key: jax.Array, params: ABRParams) -> Inputs:
