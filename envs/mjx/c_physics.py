@@ -1,9 +1,10 @@
 """MuJoCo's C engine behind the MuJoCo environments (``physics="c"``), for CPUs.
 
 MJX is written for accelerators; on a CPU MuJoCo's own C engine steps the same models 15x to
-18x faster at batches of 64 to 256 (docs/RESULTS.md). ``CPhysics`` keeps the environments' contract (pure ``reset`` and
-``step`` that jit and vmap, the state a pytree of fixed shapes) by calling the C engine from
-inside the compiled step through one host callback (``jax.pure_callback``):
+18x faster at batches of 64 to 256 (docs/RESULTS.md). ``CPhysics`` keeps the environments'
+contract (pure ``reset`` and ``step`` that jit and vmap, the state a pytree of fixed shapes) by
+calling the C engine from inside the compiled step through one host callback
+(``jax.pure_callback``):
 
 - one call per control step for the whole batch: every seed, input and rollout that the
   surrounding ``vmap``s stack (``vmap_method="broadcast_all"``), so a training iteration stays
@@ -30,9 +31,10 @@ carried warm start, median 1e-15; ``tests/test_mjx_envs.py`` holds the compariso
 What the callback costs: no ``jax.grad`` through the physics (the policy-gradient methods here
 never need it); ``"c"`` only where JAX computes on the CPU (``physics.resolve_physics``); the
 C threads compete with XLA's own for the cores; with the batch sharded over several (forced)
-CPU devices, XLA gathers it onto one device for the callback (one call for all shards, which the
-C threads then spread over the cores; it warns "Involuntary full rematerialization"). MuJoCo's C engine resets a simulation that goes unstable
-(with a warning) where MJX would carry NaNs.
+CPU devices, XLA gathers it onto one device for the callback (one call for all shards, which
+the C threads then spread over the cores; it warns "Involuntary full rematerialization").
+MuJoCo's C engine resets a simulation that goes unstable (with a warning) where MJX would carry
+NaNs.
 """
 
 from __future__ import annotations
