@@ -13,7 +13,7 @@ from idb_jax.runs import default_run_dir
 from tests.conftest import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
-PROCESSES, SEEDS = 8, (0, 1)
+PROCESSES, SEEDS = 4, (0, 1)
 LOGS = ("config.json", "metrics.jsonl", "metrics.csv", "evaluations.jsonl", "heuristics.json")
 
 
@@ -38,10 +38,11 @@ def test_default_run_dir_in_the_same_second(tmp_path, monkeypatch):
     assert sweep.name == "load_balance_2-a2c-state-sweep-20270101-000000"
 
 
-# 8 processes on 2 cores: about a minute, mostly each one's tracing; in the default run, as the
+# 4 processes on 2 cores (twice the cores, so they contend), mostly each one's tracing (8 took
+# about a minute, the suite's slowest test); in the default run, as the
 # only check of runs started together
 def test_concurrent_run_folders(tmp_path):
-    """PROCESSES train.py runs started together into one runs/ root (two seeds, four runs
+    """PROCESSES train.py runs started together into one runs/ root (two seeds, two runs
     each): PROCESSES folders, each with the logs of the same run made alone, byte for byte."""
     cfg = tiny_config("grid_world_1d")
     alone = {}
