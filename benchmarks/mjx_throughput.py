@@ -55,8 +55,8 @@ if not __package__:  # run by path: the repository root on sys.path
 
 from benchmarks.timing import compile_then_time
 from idb_jax import TrainConfig, Trainer, train
+from idb_jax.config import BASELINES
 
-BASELINES = ("state", "group", "multi", "meta", "lstm")
 # Brax's trainers pmap over an axis of this name; the stand-ins shard over a mesh axis of the
 # same name, so that the arrays they make carry the sharding the pmapped training epoch returns
 # and its second call does not recompile.

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Figure 4 (TRPO) or figure 8 (PPO) on one machine: state, group, multi and meta as four
-# train.py processes side by side (reproduce_paper_scale.py), 3 seeds each in one program,
+# Figure 4 (TRPO) or figure 8 (PPO) on one machine: state, group, multi, meta and meta_head as
+# five train.py processes side by side (reproduce_paper_scale.py), 3 seeds each in one program,
 # with the paper's settings (appendix K: gamma 0.99, lambda 1, 128-64 ReLU policy and value
 # networks, value lr 1e-3, KL bound 0.01; PPO as in OpenAI baselines: clip 0.2, Adam 3e-4,
 # 10 epochs of 32 minibatches; advantages standardized, no entropy bonus), tested every 20
@@ -35,7 +35,7 @@ esac
 train_args=$(python benchmarks/reproduce_mujoco.py --algo "$algo" --num-inputs "${NUM_INPUTS:-8}" \
     --num-test-inputs "${NUM_TEST:-100}" --print-train-args)
 exec python benchmarks/reproduce_paper_scale.py --env "$env" --env-kwargs "${ENV_KWARGS:-{\}}" \
-    --baselines ${BASELINES:-state group multi meta} --seeds 3 --iterations 100000 \
+    --baselines ${BASELINES:-state group multi meta meta_head} --seeds 3 --iterations 100000 \
     --eval-every "${EVAL_EVERY:-20}" --sweep --train-args "$train_args ${EXTRA:-}" \
     --root "$root/${algo}_$env" --time-limit "$seconds" --memory-fraction "${MEM_FRACTION:-0.2}" \
     --json

@@ -59,7 +59,7 @@ if not __package__:  # run by path: the repository root on sys.path
 
 from envs import grid_world
 from envs.heuristics import coin_flip
-from idb_jax import TrainConfig, Trainer
+from idb_jax import TrainConfig, Trainer, config
 from idb_jax.baselines import make_baseline
 from idb_jax.baselines.base import (
     explained_variance,
@@ -71,7 +71,7 @@ from idb_jax.returns import discounted_returns
 from idb_jax.rollout import rollout
 from idb_jax.trainer import TrainState, train_key
 
-BASELINES = ("none", "state", "group", "multi", "meta", "lstm")
+BASELINES = ("none", *config.BASELINES)
 MEASURE_STREAM = 7  # measured batches: fold_in(key(seed), MEASURE_STREAM), apart from training
 
 

@@ -32,11 +32,11 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 from benchmarks.reproduce_common import baseline_config, train_baseline
+from idb_jax.config import BASELINES
 from idb_jax.figures import learning_curves
 
 ENV = "abr"
 FIGURE = "figure 5 (right)"
-BASELINES = ("state", "group", "multi", "meta", "lstm")
 REFERENCE_HEURISTIC = "robust_mpc"  # the best heuristic, the one the paper's figure compares to
 
 

@@ -29,9 +29,9 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 from benchmarks.reproduce_common import baseline_config, train_baseline
+from idb_jax.config import BASELINES
 from idb_jax.figures import learning_curves, policy_grid, policy_heatmaps
 
-BASELINES = ("state", "group", "multi", "meta", "lstm")
 FIGURES = {"load_balance_2": "figure 2b (right)", "load_balance": "figure 5 (left)"}
 
 

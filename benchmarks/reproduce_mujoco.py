@@ -49,11 +49,12 @@ import numpy as np
 if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
-from idb_jax import TrainConfig, Trainer, from_preset, train
+from idb_jax import TrainConfig, Trainer, config, from_preset, train
 from idb_jax.figures import learning_curves
 
 ENVS = ("walker2d_wind", "halfcheetah_tiles", "arm7dof_tracking", "walker2d_wind_pomdp")
-BASELINES = ("state", "group", "multi", "meta")
+# figure 4 and 8's baselines (and ours); any of config.BASELINES may be asked for
+BASELINES = ("state", "group", "group_residual", "multi", "meta", "meta_head")
 FIGURES = {"trpo": "figure 4", "ppo": "figure 8"}
 PANELS = {
     "walker2d_wind": "left",
@@ -261,7 +262,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--env", choices=ENVS, default="walker2d_wind")
     parser.add_argument("--algo", choices=tuple(FIGURES), default="trpo")
-    parser.add_argument("--baselines", nargs="+", default=list(BASELINES), choices=BASELINES)
+    parser.add_argument("--baselines", nargs="+", default=list(BASELINES), choices=config.BASELINES)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=200)

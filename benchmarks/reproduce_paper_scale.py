@@ -195,7 +195,11 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--env", default="load_balance")
     p.add_argument("--env-kwargs", default="{}", help="JSON, as train.py --env-kwargs")
-    p.add_argument("--baselines", nargs="+", default=["state", "group", "multi", "meta", "lstm"])
+    p.add_argument(
+        "--baselines",
+        nargs="+",
+        default=["state", "group", "group_residual", "multi", "meta", "meta_head", "lstm"],
+    )
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--iterations", type=int, default=10_000)
     p.add_argument("--eval-every", type=int, default=500)

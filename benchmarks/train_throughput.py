@@ -11,7 +11,7 @@ rollouts. All baselines run in the same process, one after the other, so their r
 
     python benchmarks/train_throughput.py                       # load_balance, all baselines
     python benchmarks/train_throughput.py --baselines state meta --num-seeds 8 --json
-    python benchmarks/train_throughput.py --baselines state meta --set meta_step_head=false
+    python benchmarks/train_throughput.py --baselines state meta meta_head --set inner_steps=2
     python benchmarks/train_throughput.py --env walker2d_wind --algo ppo --baselines state meta \
         --num-seeds 3 --num-inputs 8 --set physics=c
 """
@@ -31,9 +31,8 @@ if not __package__:  # run by path: the repository root on sys.path
 from benchmarks.options import parse_assignments
 from benchmarks.timing import compile_then_time
 from idb_jax import TrainConfig, Trainer, from_preset
+from idb_jax.config import BASELINES
 from idb_jax.keys import seed_keys
-
-BASELINES = ("state", "group", "multi", "meta", "lstm")
 
 
 def measure(cfg: TrainConfig, iterations: int, repeats: int) -> dict:
@@ -75,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
         nargs="*",
         default=[],
         metavar="FIELD=VALUE",
-        help="TrainConfig fields for every baseline, VALUE as JSON, e.g. meta_step_head=false "
+        help="TrainConfig fields for every baseline, VALUE as JSON, e.g. inner_steps=2 "
         "inner_sample_steps=64 (state, measured alongside, gets them too)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object last")

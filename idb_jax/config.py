@@ -2,12 +2,13 @@
 
 Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
 gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
-linearly to 0.001 over 10,000 iterations; the meta baseline adapts with 5 SGD steps and learns
-at 1e-3. Where a default departs from the paper, docs/CONFIG.md says why: the entropy bonus starts
-at 0.01, not 1; the value networks read the step index and fit with Huber's loss; the meta
-network's per-step bias is adapted exactly; the inner learning rate is 1e-2. The dataclass is
-also the command line of ``train.py`` (tyro): each field's docstring, a line or two, is its
-``--help``; per-environment settings are presets (``idb_jax.presets``).
+linearly to 0.001 over 10,000 iterations; the meta baseline (Algorithm 1) adapts with 5 SGD
+steps and learns at 1e-3. Where a default departs from the paper, docs/CONFIG.md says why: the
+entropy bonus starts at 0.01, not 1; the value networks read the step index and fit with
+Huber's loss; the inner learning rate is 1e-2. Two baselines are ours, not the paper's:
+``meta_head`` (Algorithm 1 plus a per-step bias adapted exactly) and ``group_residual``. The
+dataclass is also the command line of ``train.py`` (tyro): each field's docstring, a line or
+two, is its ``--help``; per-environment settings are presets (``idb_jax.presets``).
 
 This module imports nothing else of ``idb_jax``: the choices of ``algo`` and ``baseline`` are
 ``Literal`` types here, equal to the keys of ``idb_jax.algos.REGISTRY`` and
@@ -32,7 +33,7 @@ import envs  # the registry only; environments import lazily
 from envs.typecheck import check as check_type
 
 Algo = Literal["a2c", "ppo", "trpo"]
-Baseline = Literal["state", "group", "multi", "meta", "lstm"]
+Baseline = Literal["state", "group", "group_residual", "multi", "meta", "meta_head", "lstm"]
 # One preset per environment, named after it (``idb_jax.presets`` holds their values).
 Preset = Literal[
     "load_balance",
@@ -83,8 +84,9 @@ class TrainConfig:
     algo: Algo = "a2c"
     """Policy-gradient algorithm: a2c, ppo or trpo."""
     baseline: Baseline = "state"
-    """state V(s); group (leave-one-out mean of the other rollouts of an input); multi (N
-    value networks, N fixed inputs); meta (MAML meta value network); lstm V(s, z_{t:})."""
+    """state V(s); group (mean of the other rollouts of an input); multi (N value networks, N
+    fixed inputs); meta (Algorithm 1's MAML network); lstm V(s, z_{t:}); ours: meta_head,
+    group_residual (docs/CONFIG.md)."""
     env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
@@ -156,36 +158,33 @@ class TrainConfig:
     value_learning_rate: float = 1e-3
     """Learning rate of the state, multi and lstm value networks (Adam)."""
     value_time_frequencies: int = 8
-    """state, multi, meta, lstm: the value networks also read t / T and sin, cos of it at this
+    """state, multi, meta(_head), lstm: value networks also read t / T and sin, cos of it at this
     many frequencies (0: the observation alone)."""
     value_huber_delta: float | None = 1.0
-    """state, multi, meta, lstm: fit value networks with Huber's loss of this width, in scaled
-    return units (None: squared error)."""
+    """state, multi, meta(_head), lstm: fit value networks with Huber's loss of this width, in
+    scaled return units (None: squared error)."""
     value_epochs: int = 1
     """state, multi, lstm: Adam steps on each batch."""
     num_value_networks: int = 10
     """multi: N, the size of the input pool (the input sequences fixed before training) and so
     the number of value networks."""
     inner_steps: int = 5
-    """meta: plain SGD steps of the MAML inner loop."""
+    """meta, meta_head: plain SGD steps of the MAML inner loop."""
     inner_learning_rate: float = 1e-2
-    """meta: inner-loop SGD learning rate on the mean loss (the paper: 1e-4 on a summed loss;
+    """meta(_head): inner-loop SGD learning rate on the mean loss (the paper: 1e-4 on a summed loss;
     docs/CONFIG.md)."""
     meta_learning_rate: float = 1e-3
-    """meta: learning rate of the meta value network (Adam)."""
+    """meta, meta_head: learning rate of the meta value network (Adam)."""
     inner_max_grad_norm: float | None = 10.0
-    """meta: clip each inner SGD step's gradient to this global norm (None: no clipping)."""
+    """meta(_head): clip each inner SGD step's gradient to this global norm (None: no clipping)."""
     first_order: bool = False
-    """meta: first-order MAML (no second derivatives) instead of full MAML."""
+    """meta, meta_head: first-order MAML (no second derivatives) instead of full MAML."""
     inner_sample_steps: int | None = 128
-    """meta: fit the inner SGD steps on this many randomly chosen valid steps per rollout
+    """meta(_head): fit the inner SGD steps on this many randomly chosen valid steps per rollout
     (None: all of them); the outer loss and the baseline values always use every step."""
-    meta_step_head: bool = True
-    """meta: a per-step output bias that the inner loop fits exactly after its SGD steps (off:
-    Algorithm 1's SGD steps alone)."""
     meta_head_strength: float = 0.1
-    """meta: the per-step bias's initial ridge strength, in rollouts' worth of evidence for the
-    meta-learned profile (meta-learned from there)."""
+    """meta_head: the per-step bias's initial ridge strength, in rollouts' worth of evidence for
+    the meta-learned profile (meta-learned from there)."""
     lstm_size: int = 32
     """lstm: hidden size of the LSTM that reads the future input sequence."""
     lstm_future_decays: tuple[float, ...] = (0.5, 0.9, 0.98, 0.995)
@@ -241,6 +240,7 @@ class TrainConfig:
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
         """The inverse of ``to_dict``; missing fields take their defaults, unknown ones are an
         error (a typo in a config file must not be silently ignored)."""
+        values = _migrated(values)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
@@ -274,6 +274,17 @@ class TrainConfig:
         """``{field: (self's value, other's value)}`` for the fields that differ."""
         a, b = self.to_dict(), other.to_dict()
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+
+
+def _migrated(values: dict[str, Any]) -> dict[str, Any]:
+    """Config files written before 2026-12-18 had ``meta_step_head`` (default true): ``meta``
+    with it on is today's ``meta_head``; with it off, ``meta`` (Algorithm 1) as before."""
+    if "meta_step_head" not in values:
+        return values
+    values = dict(values)
+    if values.pop("meta_step_head") and values.get("baseline", "state") == "meta":
+        values["baseline"] = "meta_head"
+    return values
 
 
 def _jsonable(value: Any) -> Any:
@@ -426,18 +437,19 @@ def validate(cfg: TrainConfig) -> None:
         len(cfg.hidden_sizes) >= 1 and all(h >= 1 for h in cfg.hidden_sizes),
         f"hidden_sizes must be non-empty positive sizes, got {cfg.hidden_sizes}",
     )
-    if cfg.baseline == "group":
+    if cfg.baseline in ("group", "group_residual"):
         _check(
             cfg.rollouts_per_input >= 2,
-            f"baseline='group' needs rollouts_per_input >= 2 (the other rollouts of the same "
-            f"input), got {cfg.rollouts_per_input}",
+            f"baseline={cfg.baseline!r} needs rollouts_per_input >= 2 (the other rollouts of the "
+            f"same input), got {cfg.rollouts_per_input}",
         )
-    if cfg.baseline == "meta":
+    if cfg.baseline in ("meta", "meta_head"):
         k = cfg.rollouts_per_input
         _check(
             k >= 2 and k % 2 == 0,
-            f"baseline='meta' adapts on one half of the k rollouts of an input and predicts the "
-            f"other (Algorithm 1), so rollouts_per_input must be even and >= 2, got {k}",
+            f"baseline={cfg.baseline!r} adapts on one half of the k rollouts of an input and "
+            f"predicts the other (Algorithm 1), so rollouts_per_input must be even and >= 2, "
+            f"got {k}",
         )
         _check(cfg.inner_steps >= 1, f"inner_steps must be >= 1, got {cfg.inner_steps}")
         _check(

@@ -21,6 +21,8 @@ COLORS = {
     "group": "tab:orange",
     "multi": "tab:purple",
     "meta": "tab:blue",
+    "meta_head": "tab:cyan",
+    "group_residual": "tab:brown",
     "lstm": "tab:olive",
 }
 

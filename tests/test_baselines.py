@@ -21,13 +21,15 @@ import pytest
 from idb_jax import Trainer
 from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
 from idb_jax.baselines.group import leave_one_out_mean
+from idb_jax.baselines.group_residual import GroupResidualBaseline
 from idb_jax.baselines.meta import MetaBaseline
 from idb_jax.baselines.state import StateBaseline, ValueState, value_loss
+from idb_jax.config import BASELINES as ALL_BASELINES
 from idb_jax.returns import discounted_returns
 from tests.conftest import TINY_ENVS, tiny_config
 
-BASELINES = ["state", "group", "multi", "meta", "lstm"]
-LEARNING = ["state", "multi", "meta", "lstm"]
+BASELINES = list(ALL_BASELINES)
+LEARNING = [b for b in BASELINES if b != "group"]
 
 # Batches of n=2 inputs x k=4 rollouts; T: tiny grid_world_1d's horizon, which sections 1-6 use.
 N, K, T = 2, 4, 12
@@ -329,6 +331,23 @@ def test_leave_one_out_mean_matches_a_python_loop():
     np.testing.assert_allclose(
         leave_one_out_mean(jnp.asarray(returns)), expected, rtol=1e-5, atol=1e-6
     )
+
+
+def test_group_residual_is_v_plus_the_other_running_rollouts_mean_residual(ended):
+    """``group_residual`` against a Python loop: V(s_jt) plus the mean of G - V(s) at step t
+    over the other rollouts of the input still running at t (ended rollouts do not count)."""
+    spec, batch, _, _ = ended
+    baseline = GroupResidualBaseline((8,), 1e-3, time_frequencies=2)
+    state = compiled_init(baseline, 3, spec)
+    v = np.asarray(StateBaseline.values(baseline, state, batch))
+    values = np.asarray(jax.jit(baseline.values)(state, batch))
+    returns, mask = np.asarray(batch.returns), np.asarray(batch.mask)
+    expected = np.array(v)
+    for i, j, t in itertools.product(range(N), range(K), range(T)):
+        others = [returns[i, o, t] - v[i, o, t] for o in range(K) if o != j and mask[i, o, t]]
+        expected[i, j, t] += sum(others) / len(others) if others else 0.0
+    np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-5)
+    assert np.any(mask == 0)  # the batch has ended rollouts, so the count matters
 
 
 # --- 3. meta: a rollout's baseline never uses that rollout's own rewards --------------------------

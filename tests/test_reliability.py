@@ -21,7 +21,7 @@ import idb_jax
 import train as cli
 from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
-from idb_jax.config import field_types
+from idb_jax.config import BASELINES, field_types
 from idb_jax.runs import check_writable
 from idb_jax.trainer import TrainingDiverged
 from tests.conftest import TINY_ENVS, no_compilation, tiny_config
@@ -291,6 +291,16 @@ def test_every_field_type_checked():
     assert TrainConfig.from_dict(json.loads(json.dumps(defaults.to_dict()))) == defaults
 
 
+def test_a_config_file_from_before_meta_head_loads_as_what_it_ran():
+    """Before 2026-12-18 ``meta`` had a ``meta_step_head`` switch, on by default: such a file
+    is today's ``meta_head``; with the switch off it is ``meta``, Algorithm 1."""
+    old = TrainConfig(baseline="meta").to_dict()
+    assert TrainConfig.from_dict({**old, "meta_step_head": True}).baseline == "meta_head"
+    assert TrainConfig.from_dict({**old, "meta_step_head": False}).baseline == "meta"
+    state = TrainConfig(baseline="state").to_dict()
+    assert TrainConfig.from_dict({**state, "meta_step_head": True}).baseline == "state"
+
+
 def test_config_choices_are_the_registries():
     """TrainConfig's ``Literal`` choices of algo and baseline (which the command line offers and
     the messages list) are the registries' keys, in their order, so the two cannot drift; and
@@ -314,7 +324,7 @@ def test_cli_offers_the_config_choices(capsys):
         cli.main(["--help"])
     assert exit.value.code == 0
     out = capsys.readouterr().out
-    assert "{a2c,ppo,trpo}" in out and "{state,group,multi,meta,lstm}" in out
+    assert "{a2c,ppo,trpo}" in out and "{" + ",".join(BASELINES) + "}" in out
     with no_compilation(), pytest.raises(SystemExit) as exit:
         cli.main(["--baseline", "bogus"])
     assert exit.value.code == 2

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from idb_jax import TrainConfig, Trainer, evaluate, train
+from idb_jax.config import BASELINES
 from idb_jax.normalization import Identity
 from tests.conftest import TINY_ENVS, tiny_config
 
@@ -49,11 +50,12 @@ def test_many_seeds_in_one_program():
 # Every baseline trains on ABR (the richest inputs: a trace and the chunk sizes), and the LSTM,
 # the one baseline that reads the input features, on every discrete env. The other pairs differ
 # only in shapes; test_baselines.py takes gradients of every baseline on every env.
-# In the default run: meta on ABR, the LSTM on load_balance_2; the other pairs are `slow`.
-DEFAULT_CASES = {("abr", "meta"), ("load_balance_2", "lstm")}
+# In the default run: meta_head on ABR (it runs Algorithm 1's inner loop too), the LSTM on
+# load_balance_2; the other pairs are `slow`.
+DEFAULT_CASES = {("abr", "meta_head"), ("load_balance_2", "lstm")}
 TRAINING_CASES = [
     pytest.param(env, baseline, marks=() if (env, baseline) in DEFAULT_CASES else pytest.mark.slow)
-    for env, baseline in [("abr", b) for b in ("state", "group", "multi", "meta", "lstm")]
+    for env, baseline in [("abr", b) for b in BASELINES]
     + [(env, "lstm") for env in sorted(TINY_ENVS) if env != "abr"]
 ]
 

@@ -1,4 +1,5 @@
-"""``meta``: the MAML meta value network of Algorithm 1.
+"""``meta``: the MAML meta value network of Algorithm 1; ``meta_head``: ours, Algorithm 1 plus a
+per-step bias that the inner loop fits exactly (``step_head``; not the paper's method).
 
 For each input sequence ``z`` and its ``k`` rollouts (vmapped over the ``n`` sequences):
 
@@ -18,7 +19,8 @@ baseline values always use every step). The paper writes ``L_T`` as a sum and ad
 we use the mean, whose step size does not depend on how many steps a rollout has, and a
 default inner learning rate of 1e-2 (see ``TrainConfig.inner_learning_rate`` for why).
 
-With ``step_head`` the meta value network has a per-step output bias, ``V(s_t) = f(s_t) +
+``meta_head`` (``step_head=True``), our extension: the meta value network has a per-step output
+bias, ``V(s_t) = f(s_t) +
 c[t]``, and the inner loop adapts the two parts as each is best adapted: ``f`` with the SGD
 steps above (on ``G_t - c[t]``), then ``c`` exactly, as the minimizer of the inner loss plus a
 ridge penalty ``lambda sum_t (c[t] - c_0[t])^2`` that pulls it to the meta-learned profile
@@ -33,6 +35,9 @@ That per-step part is what varies most from one input sequence to the next (a bu
 large jobs at step 300 raises every return-to-go before it), and a handful of SGD steps on a
 network of the observation cannot move it: the mean loss gives each step's share of it a
 1/T-sized gradient. The exact solve keeps Theorem 1: ``c_1`` reads only the adapting half.
+With two rollouts per half and ``lambda`` near 0.1 the head puts a weight of about 0.95 on the
+adapting half's mean residual at each step, so ``meta_head`` works much like ``group`` on top of
+a state network; ``group_residual`` is that control without any meta-learning.
 """
 
 from __future__ import annotations
@@ -50,7 +55,7 @@ from idb_jax.ops import apply_gradients, masked_mean
 
 
 class MetaBaseline(TimedInputs, Baseline):
-    name = "meta"
+    name = "meta"  # "meta_head" with step_head
 
     def __init__(
         self,
@@ -75,6 +80,7 @@ class MetaBaseline(TimedInputs, Baseline):
         self.inner_max_grad_norm = inner_max_grad_norm
         self.time_frequencies = time_frequencies
         self.step_head = step_head
+        self.name = "meta_head" if step_head else "meta"
         self.huber_delta = huber_delta
         self.head_strength = head_strength
 
