@@ -19,15 +19,31 @@ Pareto sizes with scale 100 and shape 1.5: load 300 / 55 / 6.0, about 0.91) and
 
 How the simulation stays exact and cheap. With FIFO and no preemption a job's completion time
 is fixed the moment it is assigned: ``c = a + (work_left + size) / rate``. So instead of keeping
-every queued job and popping completions event by event, ``step`` looks up (binary search over
-the known arrival times) the interval ``m`` between two arrivals in which the new job will
-finish, and books it there: ``completions[m, server] += 1`` and ``partial[m] += c - a_m``. The
-reward of step ``j`` is then ``-((jobs_in_system - finishing_j) * gap_j + partial[j])``: jobs
-still running at the next arrival contribute the whole gap, the others their partial time. Each
-step costs O(num_servers + log num_jobs), independent of how many jobs are queued, with no
-inner loop. Times are never accumulated: work left is kept per server relative to now, and
-every difference of arrival times is taken between neighbouring absolute times, which float32
-subtracts exactly; that keeps 100,000-job episodes accurate in float32.
+every queued job and popping completions event by event, ``step`` looks up (a search over the
+known arrival times) the interval ``m`` between two arrivals in which the new job will finish,
+and books it there: ``completions[m, server] += 1`` and ``partial[m] += c - a_m``. The reward of
+step ``j`` is then ``-((jobs_in_system - finishing_j) * gap_j + partial[j])``: jobs still
+running at the next arrival contribute the whole gap, the others their partial time. Each step
+costs O(num_servers + log num_jobs), independent of how many jobs are queued.
+
+The state does not grow with the episode. The bookings live in a calendar of ``window``
+intervals (default 512), a ring indexed by ``m % window`` whose rows are cleared once read; a
+job that will finish ``window`` or more arrivals ahead (a huge job, a long queue) is kept
+instead as a *far* booking, ``(arrival time, sojourn)``, in its server's FIFO ring of
+``max_queue`` entries (default 256). FIFO without preemption keeps each ring in completion
+order, so only a ring's oldest entry can finish next: a step checks those (one per server,
+no search), and the few far jobs that finish in its interval leave their ring there, exactly
+as booked ones would (one without a loop, more in a loop that runs only while some are left);
+the last step drains every ring. Episodes of at most ``window`` jobs need no far bookings (the
+calendar is the whole episode), so they carry no rings, and their step is the plain booking
+above. The one limit is ``max_queue``: a server with more far bookings than that sets
+``overflow``, after which every reward of the episode is NaN (``info["queue_overflow"]``), never
+a wrong number; make the env with a larger ``max_queue`` (or ``window``). The state takes
+``4 * (window * (K + 1) + 2 * K * max_queue)`` bytes or so, with K servers (``state_bytes``).
+
+Times are never accumulated: work left is kept per server relative to now, with compensated
+sums, and every time is compared as a difference of arrival times (neighbouring absolute
+times, which float32 subtracts exactly); that keeps 100,000-job episodes accurate in float32.
 """
 
 from __future__ import annotations
@@ -104,6 +120,10 @@ class LoadBalanceParams:
     job_size_shape: jax.Array  # Pareto shape alpha (> 1 for a finite mean)
     num_servers: int = struct.field(pytree_node=False, default=10)
     num_jobs: int = struct.field(pytree_node=False, default=500)
+    # the calendar's intervals and each server's ring of far bookings (module docstring);
+    # make_params caps both at num_jobs, and max_queue is 0 when window == num_jobs
+    window: int = struct.field(pytree_node=False, default=500)
+    max_queue: int = struct.field(pytree_node=False, default=0)
 
     @property
     def mean_job_size(self) -> jax.Array:
@@ -118,14 +138,43 @@ class LoadBalanceParams:
 
 @struct.dataclass
 class LoadBalanceState:
+    """One episode's state. Its size does not grow with the episode: besides the input
+    sequence (read only; ``job`` is the cursor into it) it holds a few numbers per server, a
+    calendar of ``window`` intervals and, per server, a ring of ``max_queue`` far bookings
+    (module docstring)."""
+
     inputs: Inputs
     job: jax.Array  # i32: index of the job arriving now, the decision at hand
     work_left: jax.Array  # f32[K]: work queued at each server at arrival_time[job]
     work_error: jax.Array  # f32[K]: the rounding error of work_left (compensated summation)
     queue_length: jax.Array  # i32[K]: jobs at each server at arrival_time[job]
-    completions: jax.Array  # int[num_jobs, K]: jobs of server k finishing in interval m
-    partial: jax.Array  # f32[num_jobs]: sum of (completion - arrival_time[m]) over interval m
+    # The calendar: row m % window for the intervals m in [job, job + window).
+    completions: jax.Array  # int[window, K]: jobs of server k finishing in interval m
+    partial: jax.Array  # f32[window]: sum of (completion - arrival_time[m]) over interval m
+    # Far bookings, per server a FIFO ring: far[k, (far_head[k] + i) % max_queue] for
+    # i < far_count[k], each (arrival time of the job, its sojourn); far_first[k] is a copy
+    # of the oldest.
+    far: jax.Array  # f32[K, max_queue, 2]
+    far_head: jax.Array  # i32[K]
+    far_count: jax.Array  # i32[K]
+    far_first: jax.Array  # f32[K, 2]
+    overflow: jax.Array  # bool: a ring outgrew max_queue; every reward from then on is NaN
     done: jax.Array  # bool
+
+
+DEFAULT_WINDOW = 512
+"""``window`` when ``make_params`` is not given one (at most ``num_jobs``)."""
+
+DEFAULT_MAX_QUEUE = 256
+"""``max_queue`` when ``make_params`` is not given one (at most ``num_jobs``)."""
+
+
+def state_bytes(params: LoadBalanceParams) -> int:
+    """Bytes of one env's state, the input sequence (read only) not counted."""
+    k, window, queue = params.num_servers, params.window, params.max_queue
+    count = jnp.dtype(_count_dtype(params.num_jobs)).itemsize
+    per_server = 4 * 3 + 4 * 2 + 4 * 2 + queue * 2 * 4  # work, error, queue; far ring
+    return window * (k * count + 4) + k * per_server + 4 + 1 + 1
 
 
 def _count_dtype(num_jobs: int) -> jnp.dtype:
@@ -150,11 +199,20 @@ class LoadBalance(InputDrivenEnv):
         mean_interarrival: float = 55.0,
         job_size_scale: float = 100.0,
         job_size_shape: float = 1.5,
+        window: int | None = None,
+        max_queue: int | None = None,
     ) -> LoadBalanceParams:
         if not isinstance(num_servers, int | np.integer) or num_servers < 1:
             raise ValueError(f"num_servers must be an integer >= 1, got {num_servers!r}")
         if not isinstance(num_jobs, int | np.integer) or num_jobs < 1:
             raise ValueError(f"num_jobs must be an integer >= 1, got {num_jobs!r}")
+        for name, v in (("window", window), ("max_queue", max_queue)):
+            if v is not None and (not isinstance(v, int | np.integer) or v < 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        window = min(int(DEFAULT_WINDOW if window is None else window), int(num_jobs))
+        max_queue = min(int(DEFAULT_MAX_QUEUE if max_queue is None else max_queue), int(num_jobs))
+        if window == num_jobs:  # the calendar holds the whole episode: nothing is ever far
+            max_queue = 0
         if service_rates is None:
             service_rates = np.linspace(0.15, 1.05, num_servers)
         rates = np.asarray(service_rates, dtype=np.float64)
@@ -179,6 +237,8 @@ class LoadBalance(InputDrivenEnv):
             job_size_shape=jnp.float32(job_size_shape),
             num_servers=int(num_servers),
             num_jobs=int(num_jobs),
+            window=window,
+            max_queue=max_queue,
         )
 
     def sample_inputs(self, key: jax.Array, params: LoadBalanceParams) -> Inputs:
@@ -204,15 +264,20 @@ class LoadBalance(InputDrivenEnv):
         self, key: jax.Array, params: LoadBalanceParams, inputs: Inputs
     ) -> tuple[jax.Array, LoadBalanceState]:
         chex.assert_shape([inputs.arrival_time, inputs.job_size], (params.num_jobs,))
-        k, t = params.num_servers, params.num_jobs
+        k, w = params.num_servers, params.window
         state = LoadBalanceState(
             inputs=inputs,
             job=jnp.int32(0),
             work_left=jnp.zeros(k, jnp.float32),
             work_error=jnp.zeros(k, jnp.float32),
             queue_length=jnp.zeros(k, jnp.int32),
-            completions=jnp.zeros((t, k), _count_dtype(t)),
-            partial=jnp.zeros(t, jnp.float32),
+            completions=jnp.zeros((w, k), _count_dtype(params.num_jobs)),
+            partial=jnp.zeros(w, jnp.float32),
+            far=jnp.zeros((k, params.max_queue, 2), jnp.float32),
+            far_head=jnp.zeros(k, jnp.int32),
+            far_count=jnp.zeros(k, jnp.int32),
+            far_first=jnp.zeros((k, 2), jnp.float32),
+            overflow=jnp.bool_(False),
             done=jnp.bool_(False),
         )
         return self._observation(state), state
@@ -225,15 +290,16 @@ class LoadBalance(InputDrivenEnv):
         params: LoadBalanceParams,
     ) -> tuple[jax.Array, LoadBalanceState, jax.Array, jax.Array, dict[str, jax.Array]]:
         arrival, size = state.inputs.arrival_time, state.inputs.job_size
-        last_job = params.num_jobs - 1
+        k, w, last_job = params.num_servers, params.window, params.num_jobs - 1
         j = state.job
         live = ~state.done
-        server = jnp.clip(action.astype(jnp.int32), 0, params.num_servers - 1)
+        server = jnp.clip(action.astype(jnp.int32), 0, k - 1)
         is_last = j == last_job
         now = arrival[j]
-        gap = jnp.where(is_last, 0.0, arrival[jnp.minimum(j + 1, last_job)] - now)
+        next_arrival = arrival[jnp.minimum(j + 1, last_job)]
+        gap = jnp.where(is_last, 0.0, next_arrival - now)
 
-        chosen = jnp.arange(params.num_servers) == server  # one-hot: no scatter on [K] arrays
+        chosen = jnp.arange(k) == server  # one-hot: no scatter on [K] arrays
         # Work left is a running sum over the whole busy period of a server (tens of thousands
         # of steps behind a huge Pareto job); compensated (two-sum) updates keep its float32
         # rounding from accumulating.
@@ -241,28 +307,42 @@ class LoadBalance(InputDrivenEnv):
         error = state.work_error + error
         sojourn = jnp.sum(jnp.where(chosen, (work + error) / params.service_rates, 0.0))
         m = _finishing_interval(arrival, j, sojourn, last_job)
-        completions = state.completions.at[m, server].add(live.astype(state.completions.dtype))
-        partial = state.partial.at[m].add(jnp.where(live, sojourn - (arrival[m] - now), 0.0))
+        excess = sojourn - (arrival[m] - now)  # completion - arrival[m]
+
+        if w == params.num_jobs:  # the calendar holds the whole episode
+            completions = state.completions.at[m, server].add(live.astype(state.completions.dtype))
+            partial = state.partial.at[m].add(jnp.where(live, excess, 0.0))
+            finishing = completions[j].astype(jnp.int32)
+            partial_j = partial[j]
+            far_state = (state.far, state.far_head, state.far_count, state.far_first)
+            overflow = state.overflow
+        else:
+            completions, partial, finishing, partial_j, far_state, overflow = self._ring_step(
+                state, params, server, chosen, sojourn, m, excess
+            )
 
         queue = state.queue_length + chosen
-        finishing = completions[j].astype(jnp.int32)
-        running_through = jnp.sum(queue - finishing)  # 0 on the last step: all jobs finish
-        reward = -(running_through * gap + partial[j])
+        running_through = jnp.sum(queue) - jnp.sum(finishing)  # 0 on the last step
+        reward = jnp.where(overflow, jnp.nan, -(running_through * gap + partial_j))
 
         work, served_error = _two_sum(work, -params.service_rates * gap)
         idle = work + (error + served_error) <= 0.0
         work, error = _fast_two_sum(work, error + served_error)
         work, error = jnp.where(idle, 0.0, work), jnp.where(idle, 0.0, error)
+        far, far_head, far_count, far_first = far_state
         new = LoadBalanceState(
             inputs=state.inputs,
             job=jnp.where(live, jnp.minimum(j + 1, last_job), j),
             work_left=jnp.where(live, jnp.where(is_last, 0.0, work), state.work_left),
             work_error=jnp.where(live, jnp.where(is_last, 0.0, error), state.work_error),
-            queue_length=jnp.where(
-                live, jnp.where(is_last, 0, queue - finishing), state.queue_length
-            ),
+            queue_length=jnp.where(live, queue - finishing, state.queue_length),
             completions=completions,
             partial=partial,
+            far=far,
+            far_head=far_head,
+            far_count=far_count,
+            far_first=far_first,
+            overflow=overflow,
             done=state.done | is_last,
         )
         info = {
@@ -271,8 +351,100 @@ class LoadBalance(InputDrivenEnv):
             "sojourn_time": jnp.where(live, sojourn, 0.0),
             "completion_time": jnp.where(live, now + sojourn, 0.0),
             "jobs_in_system": jnp.where(live, jnp.sum(queue), 0),
+            "queue_overflow": overflow,
         }
         return self._observation(new), new, jnp.where(live, reward, 0.0), new.done, info
+
+    def _ring_step(self, state, params, server, chosen, sojourn, m, excess):
+        """``step``'s bookkeeping when the calendar is a ring of ``window`` < ``num_jobs``
+        intervals: (completions, partial, jobs of each server finishing in interval j,
+        their time in it, the far rings, overflow)."""
+        arrival = state.inputs.arrival_time
+        k, w, capacity, last_job = (
+            params.num_servers,
+            params.window,
+            params.max_queue,
+            params.num_jobs - 1,
+        )
+        j, live = state.job, ~state.done
+        is_last = j == last_job
+        now = arrival[j]
+        next_arrival = arrival[jnp.minimum(j + 1, last_job)]
+        servers = jnp.arange(k)
+        # The row read in the last step (interval j - 1) is cleared for interval j - 1 + w,
+        # before this step books anything. Its reads came in the last step and its writes
+        # come now, in that order, so XLA updates the calendar in place.
+        row_j = jax.lax.rem(j, w)
+        row_before = jnp.where(row_j == 0, w - 1, row_j - 1)
+        completions = state.completions.at[row_before].set(0)
+        partial = state.partial.at[row_before].set(0.0)
+        near = m - j < w
+        row = _wrap(row_j + (m - j), w)
+        completions = completions.at[jnp.where(near, row, w), server].add(
+            live.astype(completions.dtype), mode="drop"
+        )
+        partial = partial.at[jnp.where(near, row, w)].add(jnp.where(live, excess, 0.0), mode="drop")
+
+        # A far job joins its server's ring (written past the end, and dropped, if not far).
+        push = live & ~near
+        count_s = jnp.sum(jnp.where(chosen, state.far_count, 0))
+        full = count_s == capacity
+        tail = _wrap(jnp.sum(jnp.where(chosen, state.far_head, 0)) + count_s, capacity)
+        booking = jnp.stack([now, sojourn])
+        far = state.far.at[server, jnp.where(push & ~full, tail, capacity)].set(
+            booking, mode="drop"
+        )
+        joined = chosen & push & ~full
+        far_first = jnp.where((joined & (state.far_count == 0))[:, None], booking, state.far_first)
+        far_count = state.far_count + joined
+        overflow = state.overflow | (push & full)
+
+        # Far jobs that finish in interval j (usually none) leave their ring here, oldest first
+        # at each server: one without a loop, any more in a loop that runs only while some are
+        # left. Not on the last step, which drains every ring at once (below). ``far`` goes
+        # through the loop and the cond unchanged, so that XLA updates it in place.
+        def ending(loop):
+            far_count, far_first = loop[1], loop[3]
+            ends_now = ~(next_arrival - far_first[:, 0] < far_first[:, 1])  # as the search's
+            return (far_count > 0) & ends_now & live & ~is_last
+
+        def leave(loop):
+            far, far_count, far_head, far_first, jobs, time = loop
+            first = _first_true(ending(loop))
+            left = servers == first
+            time = time + jnp.sum(jnp.where(left, far_first[:, 1] - (now - far_first[:, 0]), 0.0))
+            far_head = jnp.where(left, _wrap(far_head + 1, capacity), far_head)
+            head = jnp.sum(jnp.where(left, far_head, 0))
+            far_first = jnp.where(left[:, None], far[first, head], far_first)
+            return far, far_count - left, far_head, far_first, jobs + left, time
+
+        loop = (far, far_count, state.far_head, far_first, jnp.zeros(k, jnp.int32), 0.0)
+        loop = jax.lax.while_loop(lambda loop: jnp.any(ending(loop)), leave, loop)
+        far, far_count, far_head, far_first, late_jobs, late_time = loop
+
+        # The last step: every job left finishes in its drain, far ones included.
+        def drain(far, far_count, far_head):
+            position = _wrap(jnp.arange(capacity) - far_head[:, None], capacity)
+            held = position < far_count[:, None]
+            time = jnp.sum(jnp.where(held, far[:, :, 1] - (now - far[:, :, 0]), 0.0))
+            return far, jnp.zeros_like(far_count), far_count, time
+
+        def keep(far, far_count, far_head):
+            return far, far_count, jnp.zeros_like(far_count), jnp.float32(0.0)
+
+        far, far_count, drained_jobs, drained_time = jax.lax.cond(
+            is_last & live, drain, keep, far, far_count, far_head
+        )
+        finishing = completions[row_j].astype(jnp.int32) + late_jobs + drained_jobs
+        partial_j = partial[row_j] + late_time + drained_time
+        return (
+            completions,
+            partial,
+            finishing,
+            partial_j,
+            (far, far_head, far_count, far_first),
+            overflow,
+        )
 
     def _observation(self, state: LoadBalanceState) -> jax.Array:
         size = state.inputs.job_size[state.job]
@@ -297,6 +469,17 @@ class LoadBalance(InputDrivenEnv):
     def reward_scale(self, params: LoadBalanceParams) -> float:
         """About one gap times the number of servers: the order of one step's reward."""
         return float(params.mean_interarrival) * params.num_servers
+
+
+def _wrap(i: jax.Array, capacity: int) -> jax.Array:
+    """``i % capacity`` for ``-capacity <= i < 2 * capacity``, without a division."""
+    i = jnp.where(i >= capacity, i - capacity, i)
+    return jnp.where(i < 0, i + capacity, i)
+
+
+def _first_true(x: jax.Array) -> jax.Array:
+    """Index of the first True entry (``len(x)`` if none), by a plain reduction."""
+    return jnp.min(jnp.where(x, jnp.arange(x.shape[-1]), x.shape[-1]))
 
 
 def _two_sum(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
