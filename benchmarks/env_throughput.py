@@ -9,10 +9,21 @@ same heuristic in Python for at least ``--reference-seconds``. The ratio is JAX 
 reference steps/s. For deterministic policies the benchmark also checks that the JAX returns
 match the reference's on the same input sequences (the ``max_return_rel_diff`` column).
 
+Each batch larger than ``--chunk-size`` (64) is also run in chunks: ``lax.map`` over
+``batch / chunk`` blocks of ``vmap`` over ``chunk`` envs, one compiled call for the whole
+batch. On a CPU that keeps each step's arrays (``[chunk, ...]``, every one read and written by
+a few dozen kernels a step) in the core's caches instead of streaming ``[batch, ...]`` arrays
+through memory at every kernel. ``--against FILE`` times another implementation of the env
+class too (say an older ``envs/load_balance.py``, from ``git show``), side by side on the same
+inputs. The bytes of one env's state (input sequence not counted) come from the env's
+``reset``.
+
     python benchmarks/env_throughput.py             # load_balance, earliest finish, 1..16384
     python benchmarks/env_throughput.py --env load_balance_2 --policy join_shortest_queue
     python benchmarks/env_throughput.py --quick --json        # small batches, few repeats
     python benchmarks/env_throughput.py --env abr --quick     # ABR, buffer-based, 490 chunks
+    git show main:envs/load_balance.py > /tmp/lb_main.py      # before and after, one run
+    python benchmarks/env_throughput.py --against /tmp/lb_main.py --max-batch 1024
 
 Runs unchanged on whatever ``jax.devices()[0]`` is (CPU or GPU). Another env joins by adding
 an ``EnvBench`` (its JAX policies and a reference runner) to ``BENCHES``.
@@ -22,10 +33,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import json
 import math
 import random
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -39,7 +52,7 @@ if not __package__:  # run by path: the repository root on sys.path
 
 import envs
 from benchmarks.timing import compile_then_time
-from envs import heuristics
+from envs import _REGISTRY, heuristics
 
 # (env, params, one input sequence as numpy arrays, policy name, seed) -> (return, steps)
 ReferenceRunner = Callable[[Any, Any, Any, str, int], tuple[float, int]]
@@ -132,8 +145,10 @@ def sample_batch(env, params, key: jax.Array, batch: int):
     return jax.block_until_ready(jax.vmap(env.sample_inputs, in_axes=(0, None))(keys, params))
 
 
-def make_rollout(env, params, policy: heuristics.HeuristicPolicy) -> Callable:
-    """``jit(vmap(episode))``: ``(keys[B], inputs[B]) -> returns[B]``."""
+def make_rollout(env, params, policy: heuristics.HeuristicPolicy, chunk: int = 0) -> Callable:
+    """``jit(vmap(episode))``: ``(keys[B], inputs[B]) -> returns[B]``; with ``chunk``, the
+    batch runs as ``lax.map`` over blocks of ``vmap`` over ``chunk`` envs (``B % chunk == 0``).
+    """
     length = env.episode_length(params)
 
     def episode(key, inputs):
@@ -151,7 +166,36 @@ def make_rollout(env, params, policy: heuristics.HeuristicPolicy) -> Callable:
         (_, _, ret), _ = jax.lax.scan(body, init, jax.random.split(key, length))
         return ret
 
-    return jax.jit(jax.vmap(episode))
+    if not chunk:
+        return jax.jit(jax.vmap(episode))
+
+    def in_chunks(keys, inputs):
+        blocks = lambda x: x.reshape(x.shape[0] // chunk, chunk, *x.shape[1:])
+        returns = jax.lax.map(
+            lambda block: jax.vmap(episode)(*block), (blocks(keys), jax.tree.map(blocks, inputs))
+        )
+        return returns.reshape(-1)
+
+    return jax.jit(in_chunks)
+
+
+def state_bytes(env, params) -> int:
+    """Bytes of one env's state from ``reset``, its ``inputs`` (read only) not counted."""
+    inputs = jax.eval_shape(env.sample_inputs, jax.random.key(0), params)
+    _, state = jax.eval_shape(env.reset, jax.random.key(0), params, inputs)
+    total = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state))
+    held = getattr(state, "inputs", None)
+    return total - sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(held))
+
+
+def load_against(path: str, env_name: str, overrides: dict):
+    """The env of ``env_name``'s registered class, from the module in file ``path``."""
+    module, cls, defaults = _REGISTRY[env_name]
+    spec = importlib.util.spec_from_file_location(f"against_{module.replace('.', '_')}", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return getattr(mod, cls)(**{**defaults, **overrides})
 
 
 def bench_reference(bench: EnvBench, env, params, policy: str, seconds: float, seed: int):
@@ -170,13 +214,6 @@ def bench_reference(bench: EnvBench, env, params, policy: str, seconds: float, s
     return steps / elapsed, returns
 
 
-def bench_jax(rollout, env, params, batch: int, repeats: int, seed: int, max_seconds: float):
-    inputs = sample_batch(env, params, jax.random.key(seed), batch)
-    keys = jax.random.split(jax.random.key(seed + 1), batch)
-    timing = compile_then_time(rollout, keys, inputs, repeats=repeats, max_seconds=max_seconds)
-    return timing.times, timing.compile_s, np.asarray(timing.first, np.float64)
-
-
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="load_balance", choices=sorted(BENCHES))
@@ -192,6 +229,19 @@ def main(argv: list[str] | None = None) -> dict:
         default=None,
         help="episode length override (load_balance: num_jobs, abr: num_chunks)",
     )
+    p.add_argument(
+        "--env-kwargs",
+        type=json.loads,
+        default={},
+        help="more env overrides, JSON: '{\"window\": 64}'",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=64,
+        help="also run each larger batch as lax.map over vmaps of this many envs (0: never)",
+    )
+    p.add_argument("--against", default=None, help="another module file of the env's class")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per batch size")
     p.add_argument("--max-seconds", type=float, default=20.0, help="timed runs stop after this")
     p.add_argument("--reference-seconds", type=float, default=2.0)
@@ -202,6 +252,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     bench = BENCHES[args.env]
     overrides = {} if args.episode_length is None else {bench.length_param: args.episode_length}
+    overrides |= args.env_kwargs
     env = envs.make(args.env, **overrides)
     params = env.default_params
     policies = bench.jax_policies(args.env)
@@ -219,46 +270,68 @@ def main(argv: list[str] | None = None) -> dict:
     ref_steps_per_s, ref_returns = bench_reference(
         bench, env, params, policy, ref_seconds, args.seed
     )
-    rollout = make_rollout(env, params, policies[policy])
+    sides = {"": env}  # column prefix -> env
+    if args.against:
+        sides["against "] = load_against(args.against, args.env, overrides)
     check = policy not in bench.random_policies
 
     print(f"env {args.env}, policy {policy}, {length} steps per episode, device {device}")
+    for prefix, side in sides.items():
+        name = "this env" if not prefix else f"--against {args.against}"
+        print(f"state of one env ({name}): {state_bytes(side, side.default_params):,} bytes")
     print(f"reference (plain Python, float64): {ref_steps_per_s:,.0f} steps/s")
-    head = ("batch", "steps/s", "best steps/s", "x reference", "s/run", "compile s", "ret diff")
-    print("{:>7} {:>14} {:>14} {:>12} {:>9} {:>10} {:>9}".format(*head))
+    head = ("run", "batch", "steps/s", "best steps/s", "x reference", "s/run", "compile s")
+    print("{:>22} {:>7} {:>14} {:>14} {:>12} {:>9} {:>10} {:>9}".format(*head, "ret diff"))
     results: dict[str, dict] = {}
     for batch in batch_sizes:
-        times, compile_s, returns = bench_jax(
-            rollout, env, params, batch, repeats, args.seed, args.max_seconds
-        )
-        steps = batch * length
-        median, best = statistics.median(times), min(times)
-        # Same inputs as the reference's episodes (fold_in(key(seed), i)): same returns.
-        diffs = [
-            abs(returns[i] - r) / max(abs(r), 1e-12) for i, r in ref_returns.items() if i < batch
-        ]
-        diff = max(diffs) if check and diffs else None
-        results[str(batch)] = {
-            "steps_per_s": steps / median,
-            "best_steps_per_s": steps / best,
-            "ratio": steps / median / ref_steps_per_s,
-            "median_s": median,
-            "repeats": len(times),
-            "compile_s": compile_s,
-            "max_return_rel_diff": diff,
-        }
-        r = results[str(batch)]
-        print(
-            f"{batch:>7} {r['steps_per_s']:>14,.0f} {r['best_steps_per_s']:>14,.0f} "
-            f"{r['ratio']:>12,.1f} {median:>9.4f} {compile_s:>10.2f} "
-            f"{'-' if diff is None else f'{diff:.1e}':>9}",
-            flush=True,
-        )
+        inputs = sample_batch(env, params, jax.random.key(args.seed), batch)
+        keys = jax.random.split(jax.random.key(args.seed + 1), batch)
+        chunked = args.chunk_size and batch > args.chunk_size and batch % args.chunk_size == 0
+        row: dict[str, dict] = {}
+        for prefix, side in sides.items():
+            for chunk in (0, args.chunk_size) if chunked else (0,):
+                rollout = make_rollout(side, side.default_params, policies[policy], chunk)
+                timing = compile_then_time(
+                    rollout, keys, inputs, repeats=repeats, max_seconds=args.max_seconds
+                )
+                returns = np.asarray(timing.first, np.float64)
+                steps, median = batch * length, statistics.median(timing.times)
+                # Same inputs as the reference's episodes (fold_in(key(seed), i)): same returns.
+                diffs = [
+                    abs(returns[i] - r) / max(abs(r), 1e-12)
+                    for i, r in ref_returns.items()
+                    if i < batch
+                ]
+                r = {
+                    "steps_per_s": steps / median,
+                    "best_steps_per_s": steps / min(timing.times),
+                    "ratio": steps / median / ref_steps_per_s,
+                    "median_s": median,
+                    "repeats": len(timing.times),
+                    "compile_s": timing.compile_s,
+                    "max_return_rel_diff": max(diffs) if check and diffs else None,
+                }
+                run = f"{prefix}{f'chunks of {chunk}' if chunk else 'vmap'}"
+                row[run] = r
+                diff = r["max_return_rel_diff"]
+                print(
+                    f"{run:>22} {batch:>7} {r['steps_per_s']:>14,.0f} "
+                    f"{r['best_steps_per_s']:>14,.0f} {r['ratio']:>12,.1f} {median:>9.4f} "
+                    f"{r['compile_s']:>10.2f} {'-' if diff is None else f'{diff:.1e}':>9}",
+                    flush=True,
+                )
+        # the plain vmap of this env keeps the keys of earlier versions of this output
+        results[str(batch)] = {**row["vmap"], "runs": row}
     out = {
         "env": args.env,
         "policy": policy,
         "episode_length": length,
         "device": device,
+        "env_overrides": overrides,
+        "state_bytes": {
+            (prefix.strip() or "this"): state_bytes(side, side.default_params)
+            for prefix, side in sides.items()
+        },
         "reference_steps_per_s": ref_steps_per_s,
         "reference_episodes": len(ref_returns),
         "jax": results,

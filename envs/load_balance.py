@@ -33,13 +33,14 @@ instead as a *far* booking, ``(arrival time, sojourn)``, in its server's FIFO ri
 ``max_queue`` entries (default 256). FIFO without preemption keeps each ring in completion
 order, so only a ring's oldest entry can finish next: a step checks those (one per server,
 no search), and the few far jobs that finish in its interval leave their ring there, exactly
-as booked ones would (one without a loop, more in a loop that runs only while some are left);
-the last step drains every ring. Episodes of at most ``window`` jobs need no far bookings (the
-calendar is the whole episode), so they carry no rings, and their step is the plain booking
-above. The one limit is ``max_queue``: a server with more far bookings than that sets
-``overflow``, after which every reward of the episode is NaN (``info["queue_overflow"]``), never
-a wrong number; make the env with a larger ``max_queue`` (or ``window``). The state takes
-``4 * (window * (K + 1) + 2 * K * max_queue)`` bytes or so, with K servers (``state_bytes``).
+as booked ones would, in a loop (one a round) that runs only while one is due (under ``vmap``:
+in some env of the batch); the last step drains every ring. Episodes of at most ``window``
+jobs need no far bookings (the calendar is the whole episode), so they carry no rings, and
+their step is the plain booking above. The one limit is ``max_queue``: a server with more far
+bookings than that sets ``overflow``, after which every reward of the episode is NaN
+(``info["queue_overflow"]``), never a wrong number; make the env with a larger ``max_queue``
+(or ``window``). The state takes about ``window * (2 * K + 4) + 8 * K * max_queue`` bytes with
+K servers (counts take 4 bytes past 32,767 jobs; ``benchmarks/env_throughput.py`` prints it).
 
 Times are never accumulated: work left is kept per server relative to now, with compensated
 sums, and every time is compared as a difference of arrival times (neighbouring absolute
@@ -167,14 +168,6 @@ DEFAULT_WINDOW = 512
 
 DEFAULT_MAX_QUEUE = 256
 """``max_queue`` when ``make_params`` is not given one (at most ``num_jobs``)."""
-
-
-def state_bytes(params: LoadBalanceParams) -> int:
-    """Bytes of one env's state, the input sequence (read only) not counted."""
-    k, window, queue = params.num_servers, params.window, params.max_queue
-    count = jnp.dtype(_count_dtype(params.num_jobs)).itemsize
-    per_server = 4 * 3 + 4 * 2 + 4 * 2 + queue * 2 * 4  # work, error, queue; far ring
-    return window * (k * count + 4) + k * per_server + 4 + 1 + 1
 
 
 def _count_dtype(num_jobs: int) -> jnp.dtype:
@@ -400,9 +393,9 @@ class LoadBalance(InputDrivenEnv):
         overflow = state.overflow | (push & full)
 
         # Far jobs that finish in interval j (usually none) leave their ring here, oldest first
-        # at each server: one without a loop, any more in a loop that runs only while some are
-        # left. Not on the last step, which drains every ring at once (below). ``far`` goes
-        # through the loop and the cond unchanged, so that XLA updates it in place.
+        # at each server, one a loop round; the loop runs only while one is due (in some env
+        # of the batch). Not on the last step, which drains every ring at once (below).
+        # ``far`` goes through the loop and the cond unchanged, so XLA updates it in place.
         def ending(loop):
             far_count, far_first = loop[1], loop[3]
             ends_now = ~(next_arrival - far_first[:, 0] < far_first[:, 1])  # as the search's
