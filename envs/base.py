@@ -28,6 +28,9 @@ The contract, in full (the methods of ``InputDrivenEnv`` below):
 - ``input_data(params)`` names the files the inputs are read from and their fingerprints
   (none by default; ``abr``'s trace folders), which a run records so that a resume on other
   data is refused.
+- ``nan_reward_cause(params)``: why the rewards can be NaN by design (``load_balance``: a
+  server outgrew its ring of far bookings), which the trainer says when it stops on a NaN
+  return; None by default.
 """
 
 from __future__ import annotations
@@ -141,6 +144,11 @@ class InputDrivenEnv(abc.ABC):
         rewards are never scaled.
         """
         return 1.0
+
+    def nan_reward_cause(self, params: PyTree) -> str | None:
+        """Why this env's rewards can be NaN by design (an episode outgrew a fixed capacity),
+        for the trainer to say when it stops on a NaN return; None: they never are."""
+        return None
 
     def __repr__(self) -> str:
         return f"envs.make({self.name!r})"

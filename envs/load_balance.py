@@ -463,6 +463,15 @@ class LoadBalance(InputDrivenEnv):
         """About one gap times the number of servers: the order of one step's reward."""
         return float(params.mean_interarrival) * params.num_servers
 
+    def nan_reward_cause(self, params: LoadBalanceParams) -> str | None:
+        if params.max_queue == 0:  # the calendar holds the whole episode: nothing is far
+            return None
+        return (
+            f"{self.name} returns NaN rewards once a server holds more than max_queue="
+            f"{params.max_queue} jobs that finish window={params.window} or more arrivals "
+            f"ahead (info['queue_overflow']); make it with a larger max_queue (env_kwargs)"
+        )
+
 
 def _wrap(i: jax.Array, capacity: int) -> jax.Array:
     """``i % capacity`` for ``-capacity <= i < 2 * capacity``, without a division."""

@@ -90,6 +90,16 @@ _ENV_HINT = (
 )
 
 
+def _env_hint(trainer: Trainer) -> str:
+    """``_ENV_HINT``, after the env's own reason for NaN rewards if it has one."""
+    cause = trainer.env.nan_reward_cause(trainer.env_params)
+    return (
+        _ENV_HINT
+        if cause is None
+        else f"Perhaps {cause}. Else: {_ENV_HINT[0].lower()}{_ENV_HINT[1:]}"
+    )
+
+
 class TrainResult(NamedTuple):
     params: Any  # policy parameters and observation statistics (a leading seed axis if >1)
     metrics: dict[str, np.ndarray]  # per iteration: [num_iterations] or [num_seeds, num_iterations]
@@ -334,14 +344,14 @@ def _train(
         if bad is not None:
             raise TrainingDiverged(
                 f"training diverged at iteration 0 ({which(bad[1])}), before any update: the "
-                f"initial {bad[2]} is NaN or infinite. {_ENV_HINT}"
+                f"initial {bad[2]} is NaN or infinite. {_env_hint(trainer)}"
             )
     heuristics = heuristic_test_returns(trainer, test_inputs)
     for name, returns in heuristics.items():
         if not np.all(np.isfinite(returns)):
             raise TrainingDiverged(
                 f"the heuristic {name!r} scores NaN or infinite test returns on {cfg.env}, so "
-                f"the environment itself is not finite. {_ENV_HINT}"
+                f"the environment itself is not finite. {_env_hint(trainer)}"
             )
 
     chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
@@ -355,7 +365,8 @@ def _train(
         if not ok.all():
             raise TrainingDiverged(
                 f"training diverged at iteration 0 ({which(int(np.argmin(ok)))}), before any "
-                f"update: the untrained policy's test return is NaN or infinite. {_ENV_HINT}"
+                f"update: the untrained policy's test return is NaN or infinite. "
+                f"{_env_hint(trainer)}"
             )
         history.add_evaluation(0, first_test)
     env_steps = 0.0
@@ -398,10 +409,13 @@ def _train(
                     if checkpoints.latest() != first:
                         checkpoints.save(first, state, history.arrays(), record)
                     where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
+                advice = "Lower the learning rates, set max_grad_norm, or check the inputs for NaN"
+                cause = trainer.env.nan_reward_cause(trainer.env_params)
+                if cause is not None and quantity in ("train_return", "test_return"):
+                    advice = f"Perhaps {cause}. Else: {advice[0].lower()}{advice[1:]}"
                 raise TrainingDiverged(
                     f"training diverged at iteration {first + offset + 1} ({which(index)}): "
-                    f"{quantity} became NaN or infinite{where}. Lower the "
-                    f"learning rates, set max_grad_norm, or check the inputs for NaN"
+                    f"{quantity} became NaN or infinite{where}. {advice}"
                 )
             history.add_metrics(metrics)
             history.add_evaluation(done, test_returns)

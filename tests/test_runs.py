@@ -22,7 +22,7 @@ from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.plot import plot_run
 from idb_jax.runs import load_run, read_jsonl
 from idb_jax.trainer import TrainingDiverged
-from tests.conftest import no_compilation, snapshot, tiny_config
+from tests.conftest import TINY_ENVS, no_compilation, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -477,3 +477,12 @@ def test_tensorboard_logging_writes_event_files(finished_run):
     pytest.importorskip("tensorboardX")
     path, _, _ = finished_run
     assert list((path / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_queue_overflow_stops_training_naming_max_queue(tmp_path):
+    """load_balance's NaN rewards past max_queue (a ring of far bookings outgrown) stop the
+    run before any update, and the error says which limit to raise."""
+    env_kwargs = {**TINY_ENVS["load_balance_2"], "window": 2, "max_queue": 1}
+    cfg = tiny_config(env_kwargs=env_kwargs)
+    with pytest.raises(TrainingDiverged, match=r"not finite\. Perhaps .*max_queue=1 jobs"):
+        train(cfg, run_dir=tmp_path / "r")
