@@ -34,13 +34,14 @@ instead as a *far* booking, ``(arrival time, sojourn)``, in its server's FIFO ri
 order, so only a ring's oldest entry can finish next: a step checks those (one per server,
 no search), and the few far jobs that finish in its interval leave their ring there, exactly
 as booked ones would, in a loop (one a round) that runs only while one is due (under ``vmap``:
-in some env of the batch); the last step drains every ring. Episodes of at most ``window``
-jobs need no far bookings (the calendar is the whole episode), so they carry no rings, and
-their step is the plain booking above. The one limit is ``max_queue``: a server with more far
-bookings than that sets ``overflow``, after which every reward of the episode is NaN
-(``info["queue_overflow"]``), never a wrong number; make the env with a larger ``max_queue``
-(or ``window``). The state takes about ``window * (2 * K + 4) + 8 * K * max_queue`` bytes with
-K servers (counts take 4 bytes past 32,767 jobs; ``benchmarks/env_throughput.py`` prints it).
+in some env of the batch); on the last step every far job left is due. Episodes of at most
+``window`` jobs need no far bookings (the calendar is the whole episode), so they carry no
+rings, and their step is the plain booking above. The one limit is ``max_queue``: a server
+with more far bookings than that sets ``overflow``, after which every reward of the episode is
+NaN (``info["queue_overflow"]``), never a wrong number; make the env with a larger
+``max_queue`` (or ``window``). The state takes about ``window * (2 * K + 4) + 8 * K *
+max_queue`` bytes with K servers (counts take 4 bytes past 32,767 jobs;
+``benchmarks/env_throughput.py`` prints it).
 
 Times are never accumulated: work left is kept per server relative to now, with compensated
 sums, and every time is compared as a difference of arrival times (neighbouring absolute
@@ -392,14 +393,14 @@ class LoadBalance(InputDrivenEnv):
         far_count = state.far_count + joined
         overflow = state.overflow | (push & full)
 
-        # Far jobs that finish in interval j (usually none) leave their ring here, oldest first
-        # at each server, one a loop round; the loop runs only while one is due (in some env
-        # of the batch). Not on the last step, which drains every ring at once (below).
-        # ``far`` goes through the loop and the cond unchanged, so XLA updates it in place.
+        # Far jobs that finish in interval j (usually none; on the last step, all that are
+        # left) leave their ring here, oldest first at each server, one a loop round; the loop
+        # runs only while one is due (in some env of the batch). ``far`` goes through the loop
+        # unchanged, so that XLA updates it in place instead of copying it.
         def ending(loop):
             far_count, far_first = loop[1], loop[3]
             ends_now = ~(next_arrival - far_first[:, 0] < far_first[:, 1])  # as the search's
-            return (far_count > 0) & ends_now & live & ~is_last
+            return (far_count > 0) & (ends_now | is_last) & live
 
         def leave(loop):
             far, far_count, far_head, far_first, jobs, time = loop
@@ -414,22 +415,8 @@ class LoadBalance(InputDrivenEnv):
         loop = (far, far_count, state.far_head, far_first, jnp.zeros(k, jnp.int32), 0.0)
         loop = jax.lax.while_loop(lambda loop: jnp.any(ending(loop)), leave, loop)
         far, far_count, far_head, far_first, late_jobs, late_time = loop
-
-        # The last step: every job left finishes in its drain, far ones included.
-        def drain(far, far_count, far_head):
-            position = _wrap(jnp.arange(capacity) - far_head[:, None], capacity)
-            held = position < far_count[:, None]
-            time = jnp.sum(jnp.where(held, far[:, :, 1] - (now - far[:, :, 0]), 0.0))
-            return far, jnp.zeros_like(far_count), far_count, time
-
-        def keep(far, far_count, far_head):
-            return far, far_count, jnp.zeros_like(far_count), jnp.float32(0.0)
-
-        far, far_count, drained_jobs, drained_time = jax.lax.cond(
-            is_last & live, drain, keep, far, far_count, far_head
-        )
-        finishing = completions[row_j].astype(jnp.int32) + late_jobs + drained_jobs
-        partial_j = partial[row_j] + late_time + drained_time
+        finishing = completions[row_j].astype(jnp.int32) + late_jobs
+        partial_j = partial[row_j] + late_time
         return (
             completions,
             partial,
