@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
+import inspect
 import json
 import math
 import random
@@ -189,13 +190,16 @@ def state_bytes(env, params) -> int:
 
 
 def load_against(path: str, env_name: str, overrides: dict):
-    """The env of ``env_name``'s registered class, from the module in file ``path``."""
+    """The env of ``env_name``'s registered class, from the module in file ``path``, with the
+    overrides its ``make_params`` takes (an older version may not know newer ones)."""
     module, cls, defaults = _REGISTRY[env_name]
     spec = importlib.util.spec_from_file_location(f"against_{module.replace('.', '_')}", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
-    return getattr(mod, cls)(**{**defaults, **overrides})
+    env_cls = getattr(mod, cls)
+    known = inspect.signature(env_cls.make_params).parameters
+    return env_cls(**{k: v for k, v in {**defaults, **overrides}.items() if k in known})
 
 
 def bench_reference(bench: EnvBench, env, params, policy: str, seconds: float, seed: int):
