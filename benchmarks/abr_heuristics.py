@@ -22,13 +22,12 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 import envs.heuristics
-from benchmarks.abr_sessions import heuristic_sessions, summarize, table
+from benchmarks.abr_sessions import add_wins_vs_robust_mpc, heuristic_sessions, summarize, table
 from idb_jax import Trainer, from_preset
 
 
@@ -72,14 +71,7 @@ def main(argv: list[str] | None = None) -> dict:
         label = f"{name} (oracle)" if name in oracles else name
         rows[label], qoe[label] = summarize([stats]), stats["qoe"]
         print(f"  {label}: QoE {qoe[label].mean():.1f} ({seconds[name]:.0f} s)", file=sys.stderr)
-    mpc = qoe.get("robust_mpc")
-    for name, q in qoe.items():
-        if mpc is not None and name != "robust_mpc":  # paired: the same sessions and keys
-            diff = q - mpc
-            rows[name]["wins_vs_robust_mpc"] = {
-                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
-                "median": float(np.median(diff)),
-            }  # fmt: skip
+    add_wins_vs_robust_mpc(rows, qoe)
     rows = dict(sorted(rows.items(), key=lambda kv: -kv[1]["qoe"]["mean"]))
     print(table(rows, sessions, where))
     record = {

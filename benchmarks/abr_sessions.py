@@ -68,6 +68,22 @@ def summarize(per_member: list[dict[str, np.ndarray]]) -> dict[str, dict[str, fl
     return out | {"members": len(per_member)}
 
 
+def add_wins_vs_robust_mpc(rows: dict[str, dict], qoe: dict[str, np.ndarray]) -> None:
+    """Give each row but robustMPC's its paired wins against robustMPC: ``qoe[name]`` holds
+    per-session QoE on the same sessions and keys (any leading member axes), compared with
+    robustMPC's one row."""
+    if "robust_mpc" not in qoe or not np.size(qoe["robust_mpc"]):
+        return
+    mpc = np.asarray(qoe["robust_mpc"]).reshape(-1, np.shape(qoe["robust_mpc"])[-1])[0]
+    for name, q in qoe.items():
+        if name != "robust_mpc":  # paired: the same sessions and keys
+            diff = np.asarray(q) - mpc
+            rows[name]["wins_vs_robust_mpc"] = {
+                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
+                "median": float(np.median(diff)),
+            }  # fmt: skip
+
+
 def table(rows: dict[str, dict], sessions: int, where: str) -> str:
     lines = [
         f"abr: {sessions} test sessions ({where}); learned policies: mean +- std over seeds",
@@ -145,14 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
         elif (cfg.test_seed, num) != (first_cfg.test_seed, sessions):
             parser.error(f"{path} tests on other sessions than {args.runs[0]}")
     rows |= heuristic_rows
-    mpc = np.asarray(per_session.get("robust_mpc", [[]])[0])
-    for name, qoe in per_session.items():
-        if name != "robust_mpc" and mpc.size:  # paired: the same sessions and keys
-            diff = np.asarray(qoe) - mpc
-            rows[name]["wins_vs_robust_mpc"] = {
-                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
-                "median": float(np.median(diff)),
-            }  # fmt: skip
+    add_wins_vs_robust_mpc(rows, {name: np.asarray(q) for name, q in per_session.items()})
     rows = dict(sorted(rows.items(), key=lambda kv: -kv[1]["qoe"]["mean"]))
     print(table(rows, sessions, where))
     record = {"where": where, "sessions": sessions, "rows": rows, "per_session_qoe": per_session}

@@ -6,7 +6,8 @@ which a walker that falls after 20-100 steps fills a few percent. This times
 shaped like the walker preset's (``--rollouts`` x ``--steps`` slots, 17 observations, 6
 actions, the 128-64 policy), with every rollout valid for its first ``fraction x steps``
 steps, once with ``trpo_chunk_steps=None`` (one pass over every slot) and once per
-``--chunk-steps``, in one process.
+``--chunk-steps``, in one process. Each cell is compiled afresh; the last row gives each
+setting's compile time (its first call less one timed call, the median over the fractions).
 
     python benchmarks/trpo_update.py
     python benchmarks/trpo_update.py --fractions 0.05 1 --chunk-steps 2048 8192 --repeats 5
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +55,8 @@ def main(argv=None) -> dict:
     net, dist = GaussianPolicy(tuple(cfg.hidden_sizes), 6), DiagonalGaussian()
     params = net.init(jax.random.key(1), jnp.zeros(17))
     variants = [None, *args.chunk_steps]
-    out = {"rollouts": args.rollouts, "steps": args.steps, "seconds": {}}
+    out = {"rollouts": args.rollouts, "steps": args.steps, "seconds": {}, "compile_s": {}}
+    compile_s: dict[str, list[float]] = {str(c): [] for c in variants}
     print(f"TRPO update, {args.rollouts} x {args.steps} step slots, median of {args.repeats}:")
     print(f"  {'valid':>6}" + "".join(f"  {f'chunks {c}':>14}" for c in variants))
     for fraction in args.fractions:
@@ -62,12 +65,14 @@ def main(argv=None) -> dict:
         for chunk in variants:
             trpo = TRPO(net, dist, cfg.replace(trpo_chunk_steps=chunk))
             update = jax.jit(trpo.update)
-            row[str(chunk)] = compile_then_time(
-                update, params, None, batch, 0, repeats=args.repeats
-            ).median
+            timing = compile_then_time(update, params, None, batch, 0, repeats=args.repeats)
+            row[str(chunk)] = timing.median
+            compile_s[str(chunk)].append(timing.compile_s - timing.median)
         out["seconds"][str(fraction)] = row
         cells = "".join(f"  {row[str(c)]:12.3f} s" for c in variants)
         print(f"  {fraction:6.0%}{cells}", flush=True)
+    out["compile_s"] = {c: statistics.median(t) for c, t in compile_s.items()}
+    print(f"  {'compile':>6}" + "".join(f"  {out['compile_s'][str(c)]:12.3f} s" for c in variants))
     if args.json:
         print(json.dumps(out))
     return out

@@ -198,11 +198,11 @@ class TRPO(Algorithm):
             return chunk_sum(hvp, fisher.used, v) / fisher.total + self.cg_damping * v
 
         def entropy():
-            b = lambda i: part(steps, i)
-            total = chunk_sum(
-                lambda i: jnp.sum(self.dist.entropy(old(b(i))) * b(i).mask), steps.used, zeros[0]
-            )
-            return total / steps.total
+            def chunk(i):
+                b = part(steps, i)
+                return jnp.sum(self.dist.entropy(old(b)) * b.mask)
+
+            return chunk_sum(chunk, steps.used, zeros[0]) / steps.total
 
         return losses, value_and_grad, fvp, entropy
 
