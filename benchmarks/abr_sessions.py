@@ -4,12 +4,16 @@ each learned policy tested greedy and sampled, mean +- std over its seeds.
 
 Each run folder (``train.py`` or ``benchmarks/reproduce_paper_scale.py``) is restored from its
 last checkpoint, every seed of it. The test sessions are the runs' own (``num_test_inputs``
-draws of (held-out trace, offset) from ``test_seed``) or, with ``--test-trace-dir``, draws from
-every trace of another folder (e.g. a public trace set the policies never trained on); the
-heuristics see the same sessions with the same keys, so every row is paired with every other.
+draws of (held-out trace, offset) from ``test_seed``) or, with ``--test-trace-dir``, one session
+from the start of each trace of another folder (e.g. a public trace set the policies never
+trained on; ``--test-trace-sample``: ``num_test_inputs`` draws of (trace, offset) from it
+instead, as before one session per trace was the default); the heuristics see the same
+sessions with the same keys, so every row is paired with every other.
 
     python benchmarks/abr_sessions.py runs/abr_preset_cpu/state runs/abr_preset_cpu/meta
     python benchmarks/abr_sessions.py runs/abr_preset_cpu/* --test-trace-dir traces/fcc --json
+    python benchmarks/abr_sessions.py runs/abr_preset_cpu/* --test-trace-dir traces/fcc \
+        --test-trace-sample   # 100 draws (trace, offset), as docs/RESULTS.md's FCC table
 """
 
 from __future__ import annotations
@@ -64,6 +68,22 @@ def summarize(per_member: list[dict[str, np.ndarray]]) -> dict[str, dict[str, fl
     return out | {"members": len(per_member)}
 
 
+def add_wins_vs_robust_mpc(rows: dict[str, dict], qoe: dict[str, np.ndarray]) -> None:
+    """Give each row but robustMPC's its paired wins against robustMPC: ``qoe[name]`` holds
+    per-session QoE on the same sessions and keys (any leading member axes), compared with
+    robustMPC's one row."""
+    if "robust_mpc" not in qoe or not np.size(qoe["robust_mpc"]):
+        return
+    mpc = np.asarray(qoe["robust_mpc"]).reshape(-1, np.shape(qoe["robust_mpc"])[-1])[0]
+    for name, q in qoe.items():
+        if name != "robust_mpc":  # paired: the same sessions and keys
+            diff = np.asarray(q) - mpc
+            rows[name]["wins_vs_robust_mpc"] = {
+                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
+                "median": float(np.median(diff)),
+            }  # fmt: skip
+
+
 def table(rows: dict[str, dict], sessions: int, where: str) -> str:
     lines = [
         f"abr: {sessions} test sessions ({where}); learned policies: mean +- std over seeds",
@@ -93,11 +113,17 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of abr runs")
     parser.add_argument("--test-trace-dir", type=Path, default=None)
+    parser.add_argument(
+        "--test-trace-sample", action="store_true",
+        help="with --test-trace-dir: num_test_inputs draws (trace, offset), not one per trace",
+    )  # fmt: skip
     parser.add_argument("--num-test-inputs", type=int, default=None, help="default: the runs'")
     parser.add_argument("--modes", nargs="+", default=["greedy", "sample"])
     parser.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
     parser.add_argument("--json", action="store_true", help="print one JSON object last")
     args = parser.parse_args(argv)
+    if args.test_trace_sample and args.test_trace_dir is None:
+        parser.error("--test-trace-sample applies to --test-trace-dir")
     rows: dict[str, dict] = {}
     per_session: dict[str, list] = {}
     heuristic_rows = None
@@ -107,12 +133,17 @@ def main(argv: list[str] | None = None) -> dict:
             parser.error(f"{path} is a run of {cfg.env}, not abr")
         changes = {}
         if args.test_trace_dir is not None:
-            changes["env_kwargs"] = {**cfg.env_kwargs, "test_trace_dir": str(args.test_trace_dir)}
+            changes["env_kwargs"] = {
+                **cfg.env_kwargs,
+                "test_trace_dir": str(args.test_trace_dir),
+                "test_sessions": "sample" if args.test_trace_sample else "per_trace",
+            }
         if args.num_test_inputs is not None:
             changes["num_test_inputs"] = args.num_test_inputs
         cfg = cfg.replace(**changes)
         trainer, params, _ = restore_members(path, cfg)
         test_inputs = trainer.test_inputs()
+        num = int(jax.tree.leaves(test_inputs)[0].shape[0])
         for mode in args.modes:
             stats = member_sessions(trainer, params, mode, test_inputs)
             name = f"{cfg.algo} + {cfg.baseline} ({mode})"
@@ -125,20 +156,13 @@ def main(argv: list[str] | None = None) -> dict:
                 stats = heuristic_sessions(trainer, h, test_inputs)
                 heuristic_rows[name] = summarize([stats])
                 per_session[name] = [stats["qoe"].tolist()]
-            sessions, first_cfg = cfg.num_test_inputs, cfg
-        elif (cfg.test_seed, cfg.num_test_inputs) != (first_cfg.test_seed, sessions):
+            sessions, first_cfg = num, cfg
+            where = trainer.env.describe_test_set(trainer.env_params, num)
+        elif (cfg.test_seed, num) != (first_cfg.test_seed, sessions):
             parser.error(f"{path} tests on other sessions than {args.runs[0]}")
     rows |= heuristic_rows
-    mpc = np.asarray(per_session.get("robust_mpc", [[]])[0])
-    for name, qoe in per_session.items():
-        if name != "robust_mpc" and mpc.size:  # paired: the same sessions and keys
-            diff = np.asarray(qoe) - mpc
-            rows[name]["wins_vs_robust_mpc"] = {
-                "wins": int((diff > 0).sum()), "pairs": int(diff.size),
-                "median": float(np.median(diff)),
-            }  # fmt: skip
+    add_wins_vs_robust_mpc(rows, {name: np.asarray(q) for name, q in per_session.items()})
     rows = dict(sorted(rows.items(), key=lambda kv: -kv[1]["qoe"]["mean"]))
-    where = f"traces of {args.test_trace_dir}" if args.test_trace_dir else "held-out Norway traces"
     print(table(rows, sessions, where))
     record = {"where": where, "sessions": sessions, "rows": rows, "per_session_qoe": per_session}
     if args.out is not None:

@@ -18,7 +18,8 @@ The contract, in full (the methods of ``InputDrivenEnv`` below):
   (obs, state, reward, done, info)``: ``obs`` is a flat float32 vector of
   ``observation_size(params)``; ``action`` an int32 scalar below ``num_actions(params)``
   (``discrete``) or a float32 vector of ``action_size(params)``; ``reward`` a float32 scalar,
-  the environment's own (agents scale returns with the ``reward_scale`` hint); ``done`` a
+  the environment's own (agents scale returns with the ``reward_scale`` hint, which
+  ``reward_scale_problem`` says is off for extreme parameters); ``done`` a
   bool; ``info`` a dict of arrays of fixed shapes.
 - An episode takes at most ``episode_length(params)`` steps (a static int); it may end earlier
   only if ``may_end_early``. ``step`` never auto-resets: after ``done`` it keeps returning
@@ -85,6 +86,11 @@ class InputDrivenEnv(abc.ABC):
         """
         return jax.vmap(lambda k: self.sample_inputs(k, params))(jax.random.split(key, num))
 
+    def describe_test_set(self, params: PyTree, num: int) -> str | None:
+        """What ``num`` test inputs of ``test_inputs`` are, in words, for a result table's
+        caption (None: fresh draws of ``sample_inputs``, nothing to say beyond their number)."""
+        return None
+
     def input_data(self, params: PyTree) -> dict[str, dict[str, str]]:
         """The files the inputs come from, ``{parameter: {"path": ..., "sha256": ...}}``: what
         a run records of its data (none by default: inputs drawn from a model)."""
@@ -148,6 +154,12 @@ class InputDrivenEnv(abc.ABC):
     def nan_reward_cause(self, params: PyTree) -> str | None:
         """Why this env's rewards can be NaN by design (an episode outgrew a fixed capacity),
         for the trainer to say when it stops on a NaN return; None: they never are."""
+        return None
+
+    def reward_scale_problem(self, params: PyTree) -> str | None:
+        """Why ``reward_scale(params)`` is no typical reward for these parameters, naming them
+        (None, by default: it is one). Training by that hint (``TrainConfig.reward_scale=None``)
+        is then refused before any work; a ``reward_scale`` given is used as given."""
         return None
 
     def __repr__(self) -> str:

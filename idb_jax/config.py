@@ -30,10 +30,13 @@ from typing import Annotated, Any, Literal
 import tyro
 
 import envs  # the registry only; environments import lazily
+from envs.typecheck import INT32, IntRange
 from envs.typecheck import check as check_type
 
 Algo = Literal["a2c", "ppo", "trpo"]
-Baseline = Literal["state", "group", "group_residual", "multi", "meta", "meta_head", "lstm"]
+Baseline = Literal[
+    "state", "group", "group_residual", "multi", "meta", "meta_head", "lstm", "future"
+]
 # One preset per environment, named after it (``idb_jax.presets`` holds their values).
 Preset = Literal[
     "load_balance",
@@ -50,6 +53,14 @@ ALGOS: tuple[str, ...] = typing.get_args(Algo)  # in the registry's order: the m
 BASELINES: tuple[str, ...] = typing.get_args(Baseline)
 # Checked as strings by type and against the choices by ``validate``, whose message names them.
 _CHOICES = {"algo": str, "baseline": str, "preset": str | None}
+# The seeds' range; every other integer field must fit int32 (``envs.typecheck.INT32``).
+SEEDS = IntRange(
+    0,
+    2**32 - 1,
+    "JAX's random keys take 32-bit seeds: any other integer gives the key of one of these, "
+    "2**32 that of seed 0",
+)
+_INT_RANGES = {"seed": SEEDS, "test_seed": SEEDS}
 
 
 def _json_dict(args: list[str]) -> dict[str, Any]:
@@ -86,7 +97,7 @@ class TrainConfig:
     baseline: Baseline = "state"
     """state V(s); group (mean of the other rollouts of an input); multi (N value networks, N
     fixed inputs); meta (Algorithm 1's MAML network); lstm V(s, z_{t:}); ours: meta_head,
-    group_residual (docs/CONFIG.md)."""
+    group_residual, future (V(s, z_{t:}) from summaries of the future inputs; docs/CONFIG.md)."""
     env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
@@ -149,6 +160,10 @@ class TrainConfig:
     trpo_fisher_every: int = 5
     """trpo: the Fisher-vector products average over at most 1 in this many of the batch's step
     slots (every valid step while fewer are valid; OpenAI's trpo_mpi: every 5th step)."""
+    trpo_chunk_steps: int | None = 1024
+    """trpo: the update visits the batch's valid steps only, this many at a time, so that it
+    costs the steps taken rather than the step slots (None: one pass over every slot, padding
+    included; the same update up to floating-point rounding)."""
     trpo_backtrack_steps: int = 10
     """trpo: line-search tries, each shrinking the step by trpo_backtrack_ratio."""
     trpo_backtrack_ratio: float = 0.5
@@ -156,15 +171,15 @@ class TrainConfig:
 
     # --- baselines ---
     value_learning_rate: float = 1e-3
-    """Learning rate of the state, multi and lstm value networks (Adam)."""
+    """Learning rate of the state, multi, lstm and future value networks (Adam)."""
     value_time_frequencies: int = 8
-    """state, multi, meta(_head), lstm: value networks also read t / T and sin, cos of it at this
-    many frequencies (0: the observation alone)."""
+    """state, multi, meta(_head), lstm, future: value networks also read t / T and sin, cos of
+    it at this many frequencies (0: the observation alone)."""
     value_huber_delta: float | None = 1.0
-    """state, multi, meta(_head), lstm: fit value networks with Huber's loss of this width, in
-    scaled return units (None: squared error)."""
+    """state, multi, meta(_head), lstm, future: fit value networks with Huber's loss of this
+    width, in scaled return units (None: squared error)."""
     value_epochs: int = 1
-    """state, multi, lstm: Adam steps on each batch."""
+    """state, multi, lstm, future: Adam steps on each batch."""
     num_value_networks: int = 10
     """multi: N, the size of the input pool (the input sequences fixed before training) and so
     the number of value networks."""
@@ -190,6 +205,17 @@ class TrainConfig:
     lstm_future_decays: tuple[float, ...] = (0.5, 0.9, 0.98, 0.995)
     """lstm: also feed the value MLP the discounted means of the input features from t on, at
     these decays (horizons of about 1 / (1 - decay) steps); empty: the LSTM's state alone."""
+    future_horizons: tuple[int, ...] = (1, 4, 16, 64)
+    """future: feed the value network the mean of every input feature over the next h steps,
+    for each of these h (load balancing: the work arriving within the next h jobs)."""
+    future_decays: tuple[float, ...] = (0.9, 0.98, 0.995)
+    """future: and the discounted means of the input features from t on, at these decays."""
+    future_conv_channels: int = 8
+    """future: channels of a learned 1-D convolution over z_{t:} that looks only forward
+    (0: none, the fixed summaries alone)."""
+    future_conv_dilations: tuple[int, ...] = (1, 4, 16)
+    """future: one convolution layer (kernel 4) per dilation; the output at t reads inputs t to
+    t + 3 * sum(dilations)."""
 
     # --- evaluation ---
     num_test_inputs: int = 100
@@ -212,6 +238,9 @@ class TrainConfig:
         for name, value in conform_fields(self).items():
             object.__setattr__(self, name, value)  # e.g. a JSON list as the declared tuple
         validate(self)
+        env_kwargs = _explicit_test_sessions(self.env, self.env_kwargs, "per_trace")
+        if env_kwargs is not self.env_kwargs:
+            object.__setattr__(self, "env_kwargs", env_kwargs)
 
     @property
     def rollouts_per_iteration(self) -> int:
@@ -276,14 +305,39 @@ class TrainConfig:
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
 
 
+def _explicit_test_sessions(env: Any, env_kwargs: Any, default: str) -> Any:
+    """``env_kwargs`` of an ``abr`` config with a ``test_trace_dir`` but no ``test_sessions``,
+    with ``test_sessions=default`` added (a new dict); any other ``env_kwargs`` as it is.
+
+    Every config built now says how it tests on a ``test_trace_dir`` (``"per_trace"``, the
+    env's default there, unless given), so that a saved config keeps its test set whatever
+    the default, and a file without the field is one written before it existed."""
+    if (
+        env == "abr"
+        and isinstance(env_kwargs, dict)
+        and env_kwargs.get("test_trace_dir") is not None
+        and "test_sessions" not in env_kwargs
+    ):
+        return {**env_kwargs, "test_sessions": default}
+    return env_kwargs
+
+
 def _migrated(values: dict[str, Any]) -> dict[str, Any]:
-    """Config files written before 2026-12-18 had ``meta_step_head`` (default true): ``meta``
-    with it on is today's ``meta_head``; with it off, ``meta`` (Algorithm 1) as before."""
-    if "meta_step_head" not in values:
-        return values
+    """Config files of older versions, as today's fields:
+
+    - before 2026-12-18 they had ``meta_step_head`` (default true): ``meta`` with it on is
+      today's ``meta_head``; with it off, ``meta`` (Algorithm 1) as before;
+    - an ``abr`` run with a ``test_trace_dir`` in ``env_kwargs`` and no ``test_sessions`` tested
+      on ``num_test_inputs`` draws (trace, offset) from its traces, before one session per
+      trace became the default: it keeps ``test_sessions="sample"``, so that it resumes, and
+      runs again, on the test set it had."""
     values = dict(values)
-    if values.pop("meta_step_head") and values.get("baseline", "state") == "meta":
+    if values.pop("meta_step_head", False) and values.get("baseline", "state") == "meta":
         values["baseline"] = "meta_head"
+    if "env_kwargs" in values:
+        values["env_kwargs"] = _explicit_test_sessions(
+            values.get("env"), values["env_kwargs"], "sample"
+        )
     return values
 
 
@@ -329,13 +383,15 @@ def field_types() -> dict[str, Any]:
 
 def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
     """Check every field against its annotation (``envs.typecheck``: Literal choices, bool vs
-    int, numbers in strings, lists of ints, ``X | None``, floats finite in float32); returns the
-    fields whose value must be stored in its declared type (an int for a float, a list for a
-    tuple). Raises one ``ValueError`` line naming the field, what it allows and the value."""
+    int, numbers in strings, lists of ints, ``X | None``, floats finite in float32, integers in
+    int32, seeds in ``SEEDS``); returns the fields whose value must be stored in its declared
+    type (an int for a float, a list for a tuple). Raises one ``ValueError`` line naming the
+    field, what it allows and the value."""
     changed = {}
     for name, hint in field_types().items():
         value = getattr(cfg, name)
-        conformed = check_type("", name, value, _CHOICES.get(name, hint))
+        hint = _CHOICES.get(name, hint)
+        conformed = check_type("", name, value, hint, _INT_RANGES.get(name, INT32))
         if type(conformed) is not type(value) or conformed != value:
             changed[name] = conformed
     return changed
@@ -391,6 +447,12 @@ def validate(cfg: TrainConfig) -> None:
         _check(
             isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
         )
+    last_seed = cfg.seed + cfg.num_seeds - 1
+    _check(
+        last_seed <= SEEDS.high,
+        f"seed={cfg.seed} with num_seeds={cfg.num_seeds} trains seeds up to {last_seed}, but a "
+        f"seed is at most {SEEDS.high} ({SEEDS.why}); lower seed or num_seeds",
+    )
     for name in (
         "eval_every",
         "num_test_inputs",
@@ -410,6 +472,12 @@ def validate(cfg: TrainConfig) -> None:
     _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
     _check(cfg.ppo_clip > 0, f"ppo_clip must be > 0, got {cfg.ppo_clip}")
     _check(cfg.trpo_max_kl > 0, f"trpo_max_kl must be > 0, got {cfg.trpo_max_kl}")
+    _check(
+        cfg.trpo_chunk_steps is None
+        or (isinstance(cfg.trpo_chunk_steps, int) and cfg.trpo_chunk_steps >= 1),
+        f"trpo_chunk_steps must be an integer >= 1 (or None: every step slot in one pass), "
+        f"got {cfg.trpo_chunk_steps!r}",
+    )
     _check(cfg.trpo_cg_damping >= 0, f"trpo_cg_damping must be >= 0, got {cfg.trpo_cg_damping}")
     _check(
         0.0 < cfg.trpo_backtrack_ratio < 1.0,
@@ -475,6 +543,29 @@ def validate(cfg: TrainConfig) -> None:
     _check(
         all(0.0 <= d < 1.0 for d in cfg.lstm_future_decays),
         f"lstm_future_decays must each be in [0, 1), got {cfg.lstm_future_decays}",
+    )
+    _check(
+        all(isinstance(h, int) and h >= 1 for h in cfg.future_horizons),
+        f"future_horizons must each be an integer >= 1, got {cfg.future_horizons}",
+    )
+    _check(
+        all(0.0 <= d < 1.0 for d in cfg.future_decays),
+        f"future_decays must each be in [0, 1), got {cfg.future_decays}",
+    )
+    _check(
+        isinstance(cfg.future_conv_channels, int) and cfg.future_conv_channels >= 0,
+        f"future_conv_channels must be an integer >= 0, got {cfg.future_conv_channels!r}",
+    )
+    _check(
+        len(cfg.future_conv_dilations) >= 1
+        and all(isinstance(d, int) and d >= 1 for d in cfg.future_conv_dilations),
+        f"future_conv_dilations must be non-empty integers >= 1, got {cfg.future_conv_dilations}",
+    )
+    _check(
+        cfg.baseline != "future"
+        or bool(cfg.future_horizons or cfg.future_decays or cfg.future_conv_channels),
+        "baseline='future' with no future_horizons, future_decays nor future_conv_channels "
+        "reads nothing of the future inputs: that is the state baseline",
     )
     _check(
         cfg.value_time_frequencies >= 0,

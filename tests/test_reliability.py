@@ -43,12 +43,19 @@ def config_file(p: Path, **fields) -> TrainConfig:
     return TrainConfig.load(write(p / "c.json", json.dumps(fields)))
 
 
-def abr_with_traces(tmp_path, files: dict[str, str] | None):
+def abr_with_traces(tmp_path, files: dict[str, str | bytes] | None):
     folder = tmp_path / "traces"
     if files is not None:
         for name, text in files.items():
-            write(folder / name, text)
+            if isinstance(text, bytes):
+                folder.mkdir(parents=True, exist_ok=True)
+                (folder / name).write_bytes(text)
+            else:
+                write(folder / name, text)
     return lambda: envs.make("abr", trace_dir=str(folder))
+
+
+PNG = b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR"  # a binary file where a trace should be
 
 
 # (row id, what the user did, the call, exception type, message pattern). Rows needing a
@@ -107,7 +114,8 @@ CASES = [
     ("sweep-shape-field", lambda p: train(tiny_config(), sweep={"hidden_sizes": [8, 16]}),
      ValueError, r"cannot sweep 'hidden_sizes' inside one program; sweepable fields: "),
     ("resume-without-checkpoints",
-     lambda p: train(tiny_config(), run_dir=p / "empty", resume=True), FileNotFoundError,
+     lambda p: train(tiny_config(), run_dir=write(p / "empty" / "notes.txt", "").parent,
+                     resume=True), FileNotFoundError,
      r"cannot resume .*empty: it has no checkpoints/ folder"),
     # Types, checked against each field's annotation (issue 17, item 1).
     ("config-bool-as-string", lambda p: config_file(p, normalize_observations="false"),
@@ -164,6 +172,27 @@ CASES = [
      r"a.txt: trace: one period of the trace \(2 s, after which it repeats\) delivers 4e-05 "
      r"Mbit; it must deliver at least 0.0001 Mbit \(a mean of 5e-05 Mbps over this period\), "
      r"or a video would take more repeats of the trace to download than the trace clock counts"),
+    # Issue 30: tracebacks where a clear error belongs.
+    ("iterations-past-int32", lambda p: TrainConfig(num_iterations=2**31), ValueError,
+     r"^num_iterations must be at most 2147483647 \(JAX computes integers in int32, past which "
+     r"they overflow\), got 2147483648$"),
+    ("entropy-decay-past-int32", lambda p: TrainConfig(entropy_decay_iterations=10**12),
+     ValueError, r"^entropy_decay_iterations must be at most 2147483647 .*, got 1000000000000$"),
+    ("seed-past-32-bits", lambda p: TrainConfig(seed=10**20), ValueError,
+     r"^seed must be at most 4294967295 \(JAX's random keys take 32-bit seeds: any other "
+     r"integer gives the key of one of these, 2\*\*32 that of seed 0\), "
+     r"got 100000000000000000000$"),
+    ("seeds-past-32-bits", lambda p: TrainConfig(seed=2**32 - 1, num_seeds=2), ValueError,
+     r"^seed=4294967295 with num_seeds=2 trains seeds up to 4294967296, but a seed is at most "
+     r"4294967295 \(.*\); lower seed or num_seeds$"),
+    ("binary-trace-file",
+     lambda p: abr_with_traces(p, {"a.txt": "0 1.5\n1 2.0\n", "plot.png": PNG})(), ValueError,
+     r"^.*/traces/plot.png: not a trace file: it is not text \(byte 0x89 at offset 0 is not "
+     r"UTF-8\); a trace file holds one 'time_seconds throughput_mbps' line per sample "
+     r"\(Pensieve's text format\), and every non-hidden file of a trace folder is read as one$"),
+    ("env-parameter-past-int32", lambda p: envs.make("load_balance", num_jobs=2**31),
+     ValueError, r"^load_balance parameter num_jobs must be at most 2147483647 \(JAX computes "
+     r"integers in int32, past which they overflow\), got 2147483648$"),
 ]  # fmt: skip
 
 
@@ -291,6 +320,58 @@ def test_every_field_type_checked():
     assert TrainConfig.from_dict(json.loads(json.dumps(defaults.to_dict()))) == defaults
 
 
+def test_every_int_field_range_checked(tmp_path, capsys):
+    """Every integer field of TrainConfig (read from the dataclass: a field added later is
+    covered) refuses a value past int32, the seeds one past 2**32 - 1 or below 0, naming the
+    field, the bound and the value; in a config file or a flag, train.py exits 2 before it
+    creates a run folder (before, num_iterations=2**31 overflowed after config.json,
+    heuristics.json and checkpoint 0 were written)."""
+    ints = [n for n, h in field_types().items() if int in (typing.get_args(h) or (h,))]
+    ints += [n for n, h in field_types().items() if typing.get_args(h) == (int, ...)]
+    assert len(ints) >= 20 and "hidden_sizes" in ints
+    seeds = {"seed", "test_seed"}
+    tuples = {n for n, h in field_types().items() if typing.get_args(h) == (int, ...)}
+    for name in ints:
+        too_big = 2**32 if name in seeds else 2**31
+        value = (16, too_big) if name == "hidden_sizes" else too_big
+        value = (too_big,) if name in tuples and name != "hidden_sizes" else value
+        with no_compilation(), pytest.raises(ValueError) as raised:
+            TrainConfig(**{name: value})
+        bound = 2**32 - 1 if name in seeds else 2**31 - 1
+        assert re.fullmatch(
+            rf"{name} must be (integers of )?at most {bound} \(.*\), got {re.escape(repr(value))}",
+            str(raised.value),
+        ), str(raised.value)
+        try:  # the bound itself is allowed (another check may still refuse it)
+            TrainConfig(
+                **{
+                    name: (16, bound)
+                    if name == "hidden_sizes"
+                    else (bound,)
+                    if name in tuples
+                    else bound
+                }
+            )
+        except ValueError as e:
+            assert "at most" not in str(e), str(e)
+    for name in seeds:
+        with pytest.raises(ValueError, match=rf"^{name} must be at least 0 \(JAX's random keys"):
+            TrainConfig(**{name: -1})
+    runs = tmp_path / "runs"
+    file = write(tmp_path / "c.json", json.dumps({"env": "grid_world_1d", "seed": 10**20}))
+    with no_compilation():
+        assert cli.main(["--config", str(file), "--runs-root", str(runs)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: config file .*c.json: seed must be at most 4294967295 .*",
+        one_line(capsys.readouterr().err),
+    )
+    flags = ["--env", "grid_world_1d", "--num-iterations", str(2**31), "--runs-root", str(runs)]
+    with no_compilation():
+        assert cli.main(flags) == 2  # one train.py: error line, as every error of the parser
+    assert "num_iterations must be at most 2147483647" in " ".join(capsys.readouterr().err.split())
+    assert not runs.exists()
+
+
 def test_a_config_file_from_before_meta_head_loads_as_what_it_ran():
     """Before 2026-12-18 ``meta`` had a ``meta_step_head`` switch, on by default: such a file
     is today's ``meta_head``; with the switch off it is ``meta``, Algorithm 1."""
@@ -325,9 +406,8 @@ def test_cli_offers_the_config_choices(capsys):
     assert exit.value.code == 0
     out = capsys.readouterr().out
     assert "{a2c,ppo,trpo}" in out and "{" + ",".join(BASELINES) + "}" in out
-    with no_compilation(), pytest.raises(SystemExit) as exit:
-        cli.main(["--baseline", "bogus"])
-    assert exit.value.code == 2
+    with no_compilation():
+        assert cli.main(["--baseline", "bogus"]) == 2
     assert "'bogus'" in capsys.readouterr().err
 
 
@@ -412,8 +492,10 @@ def test_nan_checkpoint_refused(tmp_path):
 
 def test_nan_at_iteration_0(tmp_path):
     """Job sizes that overflow float32 in the very first batch (the scale itself fits): the
-    run stops at iteration 0, before writing heuristics, evaluations or a checkpoint."""
-    cfg = tiny_config(env_kwargs={**TINY_ENVS["load_balance_2"], "job_size_scale": 1e38})
+    run stops at iteration 0, before writing heuristics, evaluations or a checkpoint. (With a
+    reward_scale given: by the env's hint, the load of 9e35 is refused first, load-out-of-range.)"""
+    kwargs = {**TINY_ENVS["load_balance_2"], "job_size_scale": 1e38}
+    cfg = tiny_config(env_kwargs=kwargs, reward_scale=1.0)
     with pytest.raises(TrainingDiverged, match=r"iteration 0 \(seed 0\), before any update"):
         train(cfg, run_dir=tmp_path / "r")
     assert not (tmp_path / "r" / "heuristics.json").exists()
@@ -438,7 +520,8 @@ def test_resume_changed_config(tmp_path, capsys):
     with no_compilation():
         assert cli.main(["--resume", str(tmp_path / "r"), "--gamma", "0.9"]) == 2
     assert re.search(
-        r"only --num-iterations, --physics-threads, --unroll, --early-exit may change, but these "
+        r"only --num-iterations, --physics-threads, --unroll, --early-exit, --trpo-chunk-steps "
+        r"may change, but these "
         r"differ: gamma \(0.995 -> 0.9\) \(pass --allow-config-change to continue with them "
         r"anyway, recorded in the run folder\)",
         capsys.readouterr().err,
@@ -446,19 +529,23 @@ def test_resume_changed_config(tmp_path, capsys):
 
 
 def test_env_kwargs_not_json(capsys):
-    with no_compilation(), pytest.raises(SystemExit):
-        cli.main(["--env-kwargs", "{num_jobs: 3}"])
-    assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
+    with no_compilation():
+        assert cli.main(["--env-kwargs", "{num_jobs: 3}"]) == 2
+    assert one_line(capsys.readouterr().err).startswith(
+        "train.py: error: --env-kwargs must be a JSON object, e.g. '{\"num_jobs\": 100}': "
+    )
 
 
 def test_preset_env_overridden(tmp_path, capsys):
     """--preset abr --env load_balance recorded preset abr for a load_balance run."""
     file = tmp_path / "c.json"
-    with no_compilation(), pytest.raises(SystemExit) as exit:
-        cli.main(["--preset", "abr", "--env", "load_balance", "--save-config", str(file)])
-    assert exit.value.code == 2
-    err = " ".join(capsys.readouterr().err.split())  # tyro wraps the message in a box
-    assert "preset='abr' is the settings of env 'abr', but env='load_balance'" in err
+    with no_compilation():
+        assert (
+            cli.main(["--preset", "abr", "--env", "load_balance", "--save-config", str(file)]) == 2
+        )
+    assert one_line(capsys.readouterr().err).startswith(
+        "train.py: error: preset='abr' is the settings of env 'abr', but env='load_balance'"
+    )
     assert not file.exists()
 
 
@@ -487,3 +574,231 @@ def test_evaluate_nan_params():
     stats = obs_stats.replace(mean=np.full(size, np.nan, np.float32))
     with no_compilation(), pytest.raises(ValueError, match=r"NaN or inf at obs_stats.mean: "):
         idb_jax.evaluate(cfg, (policy_params, stats))
+
+
+def test_evaluate_params_of_another_config():
+    """evaluate() of parameters that are not this config's policy's (before: a raw TypeError,
+    ScopeParamShapeError or AttributeError from inside the rollout) is one ValueError saying
+    what this config's networks take and what was given, before any rollout."""
+    import jax
+
+    from idb_jax.normalization import Identity, RunningStats
+
+    def zeros(cfg):  # a config's (policy_params, obs_stats), as arrays, without running init
+        trainer, size = Trainer(cfg), Trainer(cfg).spec.obs_size
+        init = lambda: trainer.policy_net.init(jax.random.key(0), np.zeros(size, np.float32))
+        params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(init))
+        return params, RunningStats.create(size) if cfg.normalize_observations else Identity()
+
+    cfg = tiny_config()
+    this = (
+        r"this config's policy \(load_balance_2, 3 observations, hidden_sizes \(16, 8\), "
+        r"normalize_observations=True\)"
+    )
+    dense = r"policy_params\['params'\]\['MLP_0'\]\['Dense_0'\]"
+    cases = {
+        "none": (None, r"evaluate: params must be \(policy_params, obs_stats\), as "
+                 r"TrainResult.params of a run of one seed gives them .*; got None"),
+        "another env": (zeros(tiny_config("grid_world_1d")),
+                        rf"evaluate: {dense}\['kernel'\] has shape \(2, 16\), but {this} takes "
+                        rf"\(3, 16\): the params of another env .*"),
+        "another hidden size": (zeros(tiny_config(hidden_sizes=(8, 8))),
+                                rf"evaluate: {dense}\['bias'\] has shape \(8,\), but {this} "
+                                rf"takes \(16,\): .*other hidden_sizes\?"),
+        "two seeds": (jax.tree.map(lambda x: np.stack([x, x]), zeros(cfg)),
+                      r"evaluate: params hold 2 members, one per seed \(or sweep setting\): "
+                      r"every array has a leading axis of 2 .* Evaluate one member, e\.g\. "
+                      r"jax\.tree\.map\(lambda x: x\[0\], params\)"),
+        "without normalization": (zeros(tiny_config(normalize_observations=False)),
+                                  rf"evaluate: obs_stats is not what {this} takes: the params "
+                                  rf"given lack obs_stats.mean \(3,\), .*"),
+    }  # fmt: skip
+    for name, (params, pattern) in cases.items():
+        with no_compilation(), pytest.raises(ValueError) as raised:
+            idb_jax.evaluate(cfg, params)
+        assert re.fullmatch(pattern, str(raised.value)), (name, str(raised.value))
+    from idb_jax.evaluate import check_params
+
+    check_params(Trainer(cfg), zeros(cfg))  # this config's own pass
+
+
+def test_trace_subfolder(tmp_path):
+    """A subfolder next to trace files (before: skipped without a word) is named in a warning,
+    once per envs.make, and the folder's own traces load."""
+    make = abr_with_traces(tmp_path, {"a.txt": "0 1.5\n1 2.0\n", "fcc/b.txt": "0 1\n"})
+    with pytest.warns(UserWarning) as caught:
+        env = make()
+    assert [str(w.message) for w in caught] == [
+        f"trace_dir {str(tmp_path / 'traces')!r}: skipping the subfolder 'fcc'; a trace "
+        f"folder's traces are its own files, and a subfolder's are not read (give it as "
+        f"trace_dir or test_trace_dir to use them)"
+    ]
+    assert env.default_params.train_traces.length.tolist() == [2]
+
+
+TINY_FLAGS = [  # a run that is short if it starts at all
+    "--num-iterations", "2", "--eval-every", "2", "--num-inputs", "2",
+    "--rollouts-per-input", "2", "--num-test-inputs", "4", "--hidden-sizes", "16", "8",
+    "--progress", "none",
+]  # fmt: skip
+
+
+def test_one_action_env(tmp_path, capsys):
+    """load_balance with num_servers=1 has one action (before: it trained, and after 5
+    iterations warned "policy collapsed ..., lower the learning rate"): refused before any
+    work, from train.py (exit 2, no run folder) and from train() (the training chunk never
+    traced); the env itself still runs."""
+    kwargs = {"num_jobs": 24, "num_servers": 1}
+    envs.make("load_balance", **kwargs)  # (its first jnp.asarray compiles a conversion)
+    runs = tmp_path / "runs"
+    flags = ["--env", "load_balance", "--env-kwargs", json.dumps(kwargs), "--runs-root", str(runs)]
+    with no_compilation():
+        assert cli.main([*flags, *TINY_FLAGS]) == 2
+    assert re.fullmatch(
+        r"train.py: error: load_balance with env_kwargs \{'num_jobs': 24, 'num_servers': 1\} "
+        r"has a single action, so every policy is the same policy and there is nothing to learn "
+        r"\(its policy gradient is exactly 0\); give it at least 2 actions in env_kwargs "
+        r"\(load_balance: num_servers >= 2\)\. The env itself runs with one \(envs.make, its "
+        r"heuristics\)",
+        one_line(capsys.readouterr().err),
+    )
+    assert not runs.exists()
+    cfg = tiny_config("load_balance", env_kwargs=kwargs)
+    trainer = Trainer(cfg)
+    with pytest.raises(ValueError, match=r"has a single action"):
+        train(cfg, trainer=trainer, run_dir=tmp_path / "r")
+    assert trainer.traces == 0 and not (tmp_path / "r").exists()
+
+
+def test_load_out_of_range(tmp_path, capsys):
+    """mean_interarrival=1e-30 (an offered load of 1.5e32: before, training diverged at
+    iteration 1 with a hint to lower the learning rates) is refused before any work, naming
+    the load, the parameters it comes from and the allowed range; so is an absurdly low load;
+    a reward_scale given is used as given."""
+    runs = tmp_path / "runs"
+    for interarrival, load in ((1e-30, "1.5e\\+32"), (1e30, "1.5e-28")):
+        kwargs = {"num_jobs": 24, "mean_interarrival": interarrival}
+        envs.make("load_balance_2", **kwargs)  # (its first jnp.asarray compiles a conversion)
+        flags = ["--env", "load_balance_2", "--env-kwargs", json.dumps(kwargs)]
+        with no_compilation():
+            assert cli.main([*flags, "--runs-root", str(runs), *TINY_FLAGS]) == 2
+        assert re.fullmatch(
+            rf"train.py: error: load_balance_2: reward_scale=None divides the rewards by the "
+            rf"env's hint of a step's reward \(2e[-+]30\), but the offered load is {load} \(mean "
+            rf"job size 300 / mean_interarrival 1e[-+]30 / sum\(service_rates\) 2\), where a "
+            rf"step's reward is about {load} times the hint; the load must be from 1e-06 to "
+            rf"1e\+06 \(mean_interarrival from 0.00015 to 1.5e\+08 here, 150 for a load of 1\)\. "
+            rf"Change env_kwargs, or set reward_scale \(the size of a step's reward times the "
+            rf"horizon 1 / \(1 - gamma\)\), which is used as given",
+            one_line(capsys.readouterr().err),
+        )
+    assert not runs.exists()
+    kwargs = {**TINY_ENVS["load_balance_2"], "mean_interarrival": 1e-30}
+    cfg = tiny_config(env_kwargs=kwargs)
+    trainer = Trainer(cfg)
+    with pytest.raises(ValueError, match=r"the offered load is 1.5e\+32"):
+        train(cfg, trainer=trainer)
+    assert trainer.traces == 0
+    from idb_jax.trainer import check_trainable
+
+    check_trainable(cfg.replace(reward_scale=1e3), trainer.env, trainer.env_params)
+
+
+def test_resume_missing_folder(tmp_path, capsys):
+    """``--resume runs/does-not-exist`` said "it has no config.json"; it says the folder does
+    not exist, from train.py and from train()."""
+    missing = tmp_path / "runs" / "does-not-exist"
+    with no_compilation():
+        assert cli.main(["--resume", str(missing)]) == 2
+    assert re.fullmatch(
+        r"train.py: error: cannot resume .*runs/does-not-exist: that folder does not exist "
+        r"\(--resume takes a run folder, which train.py prints when it starts one\)",
+        one_line(capsys.readouterr().err),
+    )
+    with no_compilation(), pytest.raises(FileNotFoundError, match=r"that folder does not exist"):
+        train(tiny_config(), run_dir=missing, resume=True)
+    write(tmp_path / "file", "x")
+    with no_compilation():
+        assert cli.main(["--resume", str(tmp_path / "file")]) == 2
+    assert re.match(
+        r"train.py: error: cannot resume .*file: it is not a folder \(",
+        one_line(capsys.readouterr().err),
+    )
+
+
+def test_two_error_styles(tmp_path, capsys):
+    """train.py had two styles of error: tyro's box ("Error parsing cfg: ..." over several
+    lines) for a flag it could not read or a config it could not build, and one line
+    ``train.py: error: ...`` for the rest. Every one is now that line, with exit code 2."""
+    cases = {
+        ("--baseline", "bogus"): r"invalid choice 'bogus' for argument '--baseline'\. Expected "
+        r"one of \('state', 'group', .*\)\.",
+        ("--env", "load_balancer"): r"invalid choice 'load_balancer' for argument '--env'\. "
+        r"Expected one of \('grid_world_1d', 'load_balance', .*\)\.",
+        ("--seed", "abc"): r"--seed: invalid literal for int\(\) with base 10: 'abc' \(usage: "
+        r"--seed INT\)",
+        ("--learning-rat", "0.1"): r"unrecognized options: --learning-rat, 0\.1; perhaps you "
+        r"meant .*--learning-rate.*",
+        ("--env-kwargs", "{x"): r"--env-kwargs must be a JSON object, e.g. .*",
+        ("--baseline", "meta", "--rollouts-per-input", "3"): r"baseline='meta' adapts on one "
+        r"half .*rollouts_per_input must be even and >= 2, got 3",
+        ("--gamma", "2"): r"gamma must be in \[0, 1\], got 2\.0",
+    }
+    for argv, message in cases.items():
+        with no_compilation():
+            assert cli.main([*argv, "--runs-root", str(tmp_path / "runs")]) == 2, argv
+        assert re.fullmatch("train.py: error: " + message, one_line(capsys.readouterr().err))
+    assert not (tmp_path / "runs").exists()
+    # tyro draws its box in ASCII when stdout is not UTF-8 (as under pytest), else in UTF-8
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "train.py", "--seed", "abc"], cwd=ROOT, capture_output=True, text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "PYTHONIOENCODING": "utf-8"}, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr == (
+        "train.py: error: --seed: invalid literal for int() with base 10: 'abc' (usage: --seed "
+        "INT)\n"
+    )
+
+
+def test_help_at_80_columns(capsys, monkeypatch):
+    """``--help`` was 243 lines at 80 columns, one box of 52 options, ``--env STR`` with no
+    names, and descriptions broken wherever their docstring's line broke. Now: the options in
+    groups, one line each with its choices (``-H``, ``--help-verbose``, adds the
+    descriptions, each wrapped as a paragraph), in half the lines."""
+    monkeypatch.setenv("COLUMNS", "80")
+    with pytest.raises(SystemExit) as exit:
+        cli.main(["--help"])
+    assert exit.value.code == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert len(lines) < 140, len(lines)
+    assert all(len(line) <= 80 for line in lines)
+    # the choices, wrapped over two lines of the box: its borders off, the lines joined
+    unboxed = "".join(re.sub(r"^[│ ] ?|[│ ]*$", "", line) for line in lines)
+    assert "--env {" + ",".join(envs.registered()) + "}" in unboxed
+    boxes = re.findall(r"^[╭ ]─? ?(\w[\w ]*?) options", out, re.M)
+    assert boxes == ["what to train", "how much", "the policy update", "ppo and trpo",
+                         "baselines", "evaluation", "speed", "run"]  # fmt: skip
+    for flag in ("--learning-rate FLOAT (default: 0.001)", "--compare [{state,group,",
+                 "--physics {auto,c,mjx}", "--algo {a2c,ppo,trpo}"):  # fmt: skip
+        assert flag in out, flag
+    # -H: every option's description, wrapped as one paragraph (it broke where its docstring
+    # did: "... (sets --env too, which", "must then stay", "the preset's; ..."): a help line
+    # ends only where the next word would not fit in the box's 76 columns
+    with pytest.raises(SystemExit):
+        cli.main(["-H"])
+    verbose = [
+        re.sub(r"^(│ |  )|\s*│?$", "", line) for line in capsys.readouterr().out.splitlines()
+    ]
+    helps = [line if line.startswith("      ") else None for line in verbose]
+    pairs = [(a, b) for a, b in zip(helps, helps[1:], strict=False) if a and b]
+    assert len(pairs) > 30
+    for a, b in pairs:
+        assert len(a) + 1 + len(b.split()[0]) > 76, (a, b)
+    flat = " ".join(" ".join(verbose).split())
+    for text in [*cli.help_texts(TrainConfig).values(), *cli.help_texts(cli.RunOptions).values()]:
+        assert text in flat, text

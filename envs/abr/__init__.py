@@ -12,9 +12,14 @@ length, start_s)`` in seconds and Mbps: piecewise constant, sample ``i`` holding
 seconds into the trace and wrapping around at its end (its period is ``time_s[length - 1] -
 time_s[0] + 1``). Zero-bandwidth samples are allowed (time passes, no byte flows); a trace with
 no positive sample is rejected, and so are a positive sample below 1e-6 Mbps and a trace whose
-period delivers under 1e-4 Mbit (``traces.py``: the trace clock would overflow).
-``sample_inputs`` draws a training, test or synthetic trace (``input_source``; ``traces.py``,
-``synthetic.py``); ``test_inputs`` draws held-out ones.
+period delivers under 1e-4 Mbit (``traces.py``: the trace clock would overflow). Trace files
+hold ``time_seconds throughput_mbps`` lines, sampled at any rate (read exactly, no resampling;
+docs/ABR_TRACES.md). ``sample_inputs`` draws a training, test or synthetic trace
+(``input_source``; ``traces.py``, ``synthetic.py``; the training traces may come from several
+folders, ``train_trace_dirs``, weighted); ``test_inputs`` gives the held-out ones:
+``num_test_inputs`` draws of (test trace, offset), or, with ``test_sessions="per_trace"`` (the
+default with a ``test_trace_dir``), one session from the start of each test trace
+(``TEST_SESSIONS``).
 
 Dynamics (``env.py``, one step): the request waits ``link_rtt_s`` (80 ms) of trace time, then
 the chunk's bytes flow at ``bandwidth * packet_payload_portion`` (0.95); the download drains the
@@ -43,8 +48,11 @@ Observation, ``f32[25]`` (Pensieve's state, flattened; entries before the first 
 ``download_time_s``, ``throughput_mbps``, ``sleep_s`` and ``wall_time_s`` (since the episode's
 start, the end of this step's wait); all 0 for a step after ``done``.
 
-Heuristics (``heuristics.py``): ``HEURISTICS``, buffer-based (BBA), rate-based (RB) and
-robustMPC. Where a download ends in the trace, exactly and in O(log trace length): ``clock.py``.
+Heuristics (``heuristics.py``): ``HEURISTICS``, buffer-based (BBA), BOLA (BOLA-BASIC as in
+dash.js), rate-based (RB), fastMPC, robustMPC and ``oracle_mpc``, an MPC that plans with the
+true future trace: an oracle, an upper reference that result tables keep out of "the best
+heuristic" (``envs.heuristics.is_oracle``). Where a download ends in the trace, exactly and in
+O(log trace length): ``clock.py``.
 """
 
 from envs.abr.clock import Link, TracePosition
@@ -57,6 +65,7 @@ from envs.abr.env import (
     MIN_DRAIN_QUANTUM_S,
     MPC_WINDOW,
     NUM_CHUNKS,
+    TEST_SESSIONS,
     THROUGHPUT_MEMORY,
     ABRParams,
     ABRState,
@@ -64,10 +73,18 @@ from envs.abr.env import (
 from envs.abr.heuristics import (
     HEURISTICS,
     MPC_HORIZON,
+    bola,
+    bola_parameters,
     buffer_based,
+    fast_mpc,
     harmonic_mean_throughput,
+    make_bola,
     make_buffer_based,
+    make_oracle_mpc,
+    mpc_choice,
     mpc_plan_values,
+    oracle_mpc,
+    oracle_plan_values,
     rate_based,
     robust_mpc,
     robust_mpc_throughput,
@@ -82,10 +99,13 @@ from envs.abr.traces import (
     TEST_EVERY,
     VIDEO_CHUNK_BYTES,
     Inputs,
+    hold_last_sample,
     load_chunk_bytes,
     load_trace,
     load_trace_dir,
+    resample_trace,
     split_train_test,
+    window_means,
 )
 
 __all__ = [
@@ -102,6 +122,7 @@ __all__ = [
     "NORWAY_TRACE_DIR",
     "NUM_CHUNKS",
     "TEST_EVERY",
+    "TEST_SESSIONS",
     "THROUGHPUT_MEMORY",
     "VIDEO_CHUNK_BYTES",
     "ABRParams",
@@ -110,17 +131,28 @@ __all__ = [
     "Link",
     "SyntheticModel",
     "TracePosition",
+    "bola",
+    "bola_parameters",
     "buffer_based",
+    "fast_mpc",
     "fit_synthetic",
     "harmonic_mean_throughput",
+    "hold_last_sample",
     "load_chunk_bytes",
     "load_trace",
     "load_trace_dir",
+    "make_bola",
     "make_buffer_based",
+    "make_oracle_mpc",
+    "mpc_choice",
     "mpc_plan_values",
+    "oracle_mpc",
+    "oracle_plan_values",
     "rate_based",
     "robust_mpc",
+    "resample_trace",
     "robust_mpc_throughput",
     "sample_synthetic",
     "split_train_test",
+    "window_means",
 ]

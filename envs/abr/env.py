@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -61,6 +61,7 @@ from envs.abr.traces import (
     _check_trace,
     _load_trace_banks,
     _sample_from_bank,
+    hold_last_sample,
     load_chunk_bytes,
     trace_folder,
 )
@@ -101,10 +102,13 @@ class ABRParams:
     train_traces: Inputs  # batched [num_train, max_trace_len], start 0
     test_traces: Inputs  # batched [num_test, max_trace_len], start 0
     synthetic: SyntheticModel
+    # log-probability of drawing each training trace (train_trace_weights); None: uniform
+    train_log_probs: jax.Array | None = None
     num_chunks: int = struct.field(pytree_node=False, default=NUM_CHUNKS)
     num_bitrates: int = struct.field(pytree_node=False, default=len(BITRATES_KBPS))
     max_trace_len: int = struct.field(pytree_node=False, default=MAX_TRACE_LEN)
     input_source: str = struct.field(pytree_node=False, default="train")
+    test_sessions: str = struct.field(pytree_node=False, default="sample")  # TEST_SESSIONS
     train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     # (parameter, folder as given or "bundled: NAME", sha256 of its traces): ABR.input_data
@@ -134,16 +138,145 @@ class ABRState:
 
 @functools.lru_cache(maxsize=8)
 def _trace_sets(
-    folder: TraceFolder, max_len: int | None, num_states: int, test: TraceFolder | None = None
+    folder: TraceFolder,
+    max_len: int | None,
+    num_states: int,
+    test: TraceFolder | None = None,
+    train: tuple[TraceFolder, ...] | None = None,
+    train_weights: tuple[float, ...] | None = None,
+    last_sample_s: float | str = 1.0,
 ) -> dict[str, Any]:
-    """Load, split, pad and fit once per (folders, length, states): numpy arrays and names.
-    A folder is keyed by its path and the fingerprint of its files, so one edited since is
-    read again."""
-    sets, train = _load_trace_banks(folder.path, max_len, None if test is None else test.path)
-    return {**sets, "synthetic": fit_synthetic(train, num_states)}
+    """Load, split, pad and fit once per (folders, weights, length, states, last sample):
+    numpy arrays and names. A folder is keyed by its path and the fingerprint of its files, so
+    one edited since is read again."""
+    sets, loaded = _load_trace_banks(
+        folder.path,
+        max_len,
+        None if test is None else test.path,
+        None if train is None else tuple(t.path for t in train),
+        train_weights,
+        last_sample_s,
+    )
+    return {**sets, "synthetic": fit_synthetic(loaded, num_states)}
+
+
+def _train_folders(
+    train_trace_dirs: Any, train_trace_weights: Any
+) -> tuple[tuple[TraceFolder, ...] | None, tuple[float, ...] | None]:
+    """``train_trace_dirs`` and ``train_trace_weights`` checked (each folder there and holding
+    trace files), as ``TraceFolder``s and floats; a bad value raises ``ValueError`` naming it."""
+    if train_trace_dirs is None:
+        if train_trace_weights is not None:
+            raise ValueError("train_trace_weights needs train_trace_dirs (one weight a folder)")
+        return None, None
+    if isinstance(train_trace_dirs, str | Path) or not isinstance(train_trace_dirs, list | tuple):
+        raise ValueError(
+            f"train_trace_dirs must be a list of trace folders, got {train_trace_dirs!r}"
+        )
+    if not train_trace_dirs:
+        raise ValueError("train_trace_dirs must name at least one folder (None: trace_dir's)")
+    folders = []
+    for i, path in enumerate(train_trace_dirs):
+        try:
+            folders.append(trace_folder(path))
+        except ValueError as e:
+            raise ValueError(f"train_trace_dirs[{i}]: {e}") from None
+    paths = [f.path for f in folders]
+    if len(set(paths)) < len(paths):
+        again = next(p for p in paths if paths.count(p) > 1)
+        raise ValueError(f"train_trace_dirs names {again!r} twice; weight it instead")
+    if train_trace_weights is None:
+        return tuple(folders), None
+    if not isinstance(train_trace_weights, list | tuple) or len(train_trace_weights) != len(
+        folders
+    ):
+        raise ValueError(
+            f"train_trace_weights must be a list of {len(folders)} numbers, one for each of "
+            f"train_trace_dirs, got {train_trace_weights!r}"
+        )
+    weights = []
+    for w in train_trace_weights:
+        ok = isinstance(w, int | float | np.number) and not isinstance(w, bool)
+        if not (ok and math.isfinite(float(w)) and float(w) > 0):
+            raise ValueError(
+                f"train_trace_weights must be finite numbers > 0, got {train_trace_weights!r}"
+            )
+        weights.append(float(w))
+    return tuple(folders), tuple(weights)
 
 
 INPUT_SOURCES = ("train", "test", "synthetic")
+TEST_SESSIONS = ("per_trace", "sample")
+"""``test_sessions``: what ``ABR.test_inputs`` gives. ``"per_trace"``: one session per test
+trace, each from the trace's start (as many sessions as traces, whatever ``num``); the default
+with a ``test_trace_dir``. ``"sample"``: ``num`` draws of (test trace, uniform offset), with
+repeats; the default for the held-out Norway traces, and what a ``test_trace_dir`` gave
+before ``test_sessions`` existed."""
+
+
+class Transition(NamedTuple):
+    """What downloading one chunk does (``_transition``)."""
+
+    position: TracePosition  # the trace clock where the download ended
+    sleep_s: jax.Array  # the wait before the next request (the buffer above the cap)
+    buffer_s: jax.Array  # after the download and the wait
+    rebuffer_s: jax.Array
+    download_time_s: jax.Array  # RTT included
+    throughput_mbps: jax.Array  # chunk bytes over the download time
+    reward: jax.Array
+
+
+def _transition(
+    link: Link,
+    params: ABRParams,
+    position: TracePosition,
+    idle_s: jax.Array,
+    buffer_s: jax.Array,
+    chunk: jax.Array,
+    last_bitrate: jax.Array,
+    bitrate: jax.Array,
+) -> Transition:
+    """One step's dynamics and reward (this module's docstring, steps 1 to 4), from the trace
+    clock at the end of the last download, the wait still due (``idle_s``), the buffer, the
+    chunk index and the last bitrate. ``ABR.step`` steps through it, and so does the oracle MPC
+    (``heuristics.py``, which plans with the true future of the trace), in its two halves."""
+    request = _request(link, params, position, idle_s)
+    return _deliver(link, params, request, buffer_s, chunk, last_bitrate, bitrate)
+
+
+def _request(
+    link: Link, params: ABRParams, position: TracePosition, idle_s: jax.Array
+) -> TracePosition:
+    """Where the chunk's payload starts to flow: the last step's wait and this request's RTT
+    are one stretch of idle trace time. It does not depend on the bitrate."""
+    return _idle(link, position, idle_s + params.link_rtt_s)
+
+
+def _deliver(
+    link: Link,
+    params: ABRParams,
+    request: TracePosition,
+    buffer_s: jax.Array,
+    chunk: jax.Array,
+    last_bitrate: jax.Array,
+    bitrate: jax.Array,
+) -> Transition:
+    """The rest of ``_transition`` from where ``_request`` left the trace clock."""
+    nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
+    position, transfer = _download(link, request, nbytes)
+    download = params.link_rtt_s + transfer
+    rebuffer = jnp.maximum(download - buffer_s, 0.0)
+    buffer = jnp.maximum(buffer_s - download, 0.0) + params.chunk_duration_s
+    excess = jnp.maximum(buffer - params.buffer_cap_s, 0.0)
+    quantum = params.drain_quantum_s
+    sleep = jnp.where(
+        quantum > 0, jnp.ceil(excess / jnp.where(quantum > 0, quantum, 1.0)) * quantum, excess
+    )
+    mbps = params.bitrates_mbps
+    change = jnp.where(chunk > 0, jnp.abs(mbps[bitrate] - mbps[last_bitrate]), 0.0)
+    reward = mbps[bitrate] - params.rebuffer_penalty * rebuffer - params.smoothness_penalty * change
+    throughput = nbytes / _BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
+    return Transition(position, sleep, buffer - sleep, rebuffer, download, throughput, reward)
 
 
 class ABR(InputDrivenEnv):
@@ -157,7 +290,11 @@ class ABR(InputDrivenEnv):
         self,
         trace_dir: str | Path | None = None,
         test_trace_dir: str | Path | None = None,
+        train_trace_dirs: list[str | Path] | None = None,
+        train_trace_weights: list[float] | None = None,
+        last_sample_s: float | str = 1.0,
         input_source: str = "train",
+        test_sessions: str | None = None,
         num_chunks: int = NUM_CHUNKS,
         max_trace_len: int | None = None,
         chunk_duration_s: float = 4.0,
@@ -171,6 +308,13 @@ class ABR(InputDrivenEnv):
     ) -> ABRParams:
         if input_source not in INPUT_SOURCES:
             raise ValueError(f"input_source must be one of {INPUT_SOURCES}, got {input_source!r}")
+        if test_sessions is None:
+            test_sessions = "sample" if test_trace_dir is None else "per_trace"
+        if test_sessions not in TEST_SESSIONS:
+            raise ValueError(
+                f"test_sessions must be one of {TEST_SESSIONS} (or None: per_trace with a "
+                f"test_trace_dir, sample without), got {test_sessions!r}"
+            )
         chunk_bytes = load_chunk_bytes()
         if not isinstance(num_chunks, int | np.integer) or not 1 <= num_chunks <= len(
             chunk_bytes[0]
@@ -213,14 +357,29 @@ class ABR(InputDrivenEnv):
                 f"drain_quantum_s ({drain_quantum_s}) must not exceed buffer_cap_s "
                 f"({buffer_cap_s}): a wait could then empty the buffer"
             )
+        if isinstance(last_sample_s, bool) or not isinstance(last_sample_s, int | float | str):
+            raise ValueError(
+                f"abr parameter last_sample_s must be a number of seconds >= 1 or 'interval', "
+                f"got {last_sample_s!r}"
+            )
+        try:  # the value, before any load
+            hold_last_sample(np.zeros(1), np.ones(1), last_sample_s)
+        except ValueError as e:
+            raise ValueError(f"abr parameter {e}") from None
+        train, weights = _train_folders(train_trace_dirs, train_trace_weights)
         folder = trace_folder(NORWAY_TRACE_DIR if trace_dir is None else trace_dir)
         test = None if test_trace_dir is None else trace_folder(test_trace_dir)
-        sets = _trace_sets(folder, max_trace_len, int(synthetic_states), test)
+        sets = _trace_sets(
+            folder, max_trace_len, int(synthetic_states), test, train, weights, last_sample_s
+        )
         # the bundled traces by name: their path is where this copy of envs is installed
         shown = f"bundled: {NORWAY_TRACE_DIR.name}" if trace_dir is None else folder.path
         folders = (("trace_dir", shown, folder.sha256),)
         if test is not None:
             folders += (("test_trace_dir", test.path, test.sha256),)
+        for i, t in enumerate(train or ()):
+            folders += ((f"train_trace_dirs[{i}]", t.path, t.sha256),)
+        log_probs = sets["train_log_probs"]
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),
@@ -237,18 +396,21 @@ class ABR(InputDrivenEnv):
             synthetic=SyntheticModel(
                 **{k: jnp.asarray(v, f32) for k, v in sets["synthetic"].items()}
             ),
+            train_log_probs=None if log_probs is None else jnp.asarray(log_probs, f32),
             num_chunks=int(num_chunks),
             num_bitrates=len(BITRATES_KBPS),
             max_trace_len=int(sets["max_len"]),
             input_source=input_source,
+            test_sessions=test_sessions,
             train_names=sets["train_names"],
             test_names=sets["test_names"],
             trace_folders=folders,
         )
 
     def input_data(self, params: ABRParams) -> dict[str, dict[str, str]]:
-        """The trace folders the inputs come from: ``trace_dir`` (training, and testing unless
-        ``test_trace_dir`` is given) and ``test_trace_dir``, each ``{"path", "sha256"}``."""
+        """The trace folders the inputs come from: ``trace_dir`` (training unless
+        ``train_trace_dirs`` are given, and testing unless ``test_trace_dir`` is),
+        ``test_trace_dir`` and ``train_trace_dirs[i]``, each ``{"path", "sha256"}``."""
         return {name: {"path": path, "sha256": sha} for name, path, sha in params.trace_folders}
 
     # --- inputs ---------------------------------------------------------------------------------
@@ -256,19 +418,38 @@ class ABR(InputDrivenEnv):
         """A trace of ``params.input_source`` (see ``envs.abr.traces``)."""
         if params.input_source == "synthetic":
             return sample_synthetic(key, params.synthetic, params.max_trace_len)
-        bank = params.test_traces if params.input_source == "test" else params.train_traces
-        return _sample_from_bank(key, bank)
+        if params.input_source == "test":
+            return _sample_from_bank(key, params.test_traces)
+        return _sample_from_bank(key, params.train_traces, params.train_log_probs)
 
     def test_traces(self, params: ABRParams) -> Inputs:
         """The held-out traces, batched, each from its start."""
         return params.test_traces
 
     def test_inputs(self, key: jax.Array, params: ABRParams, num: int) -> Inputs:
-        """``num`` random (held-out trace, offset) draws: the unseen test inputs."""
+        """The unseen test inputs (``params.test_sessions``, see ``TEST_SESSIONS``): with
+        ``"sample"``, ``num`` random (held-out trace, offset) draws; with ``"per_trace"``, every
+        test trace once from its start (``key`` and ``num`` unused)."""
         if num < 1:
             raise ValueError(f"test_inputs: num must be >= 1, got {num!r}")
+        if params.test_sessions == "per_trace":
+            return params.test_traces
         keys = jax.random.split(key, num)
         return jax.vmap(_sample_from_bank, in_axes=(0, None))(keys, params.test_traces)
+
+    def describe_test_set(self, params: ABRParams, num: int) -> str:
+        """E.g. "one session from the start of each of the 88 traces of /data/fcc" or "100
+        draws (trace, random offset) of the 16 traces held out of bundled: norway_hsdpa"."""
+        folders = {name: path for name, path, _ in params.trace_folders}
+        n = len(params.test_names)
+        traces = f"{n} trace{'' if n == 1 else 's'}"
+        if "test_trace_dir" in folders:
+            where = f"the {traces} of {folders['test_trace_dir']}"
+        else:
+            where = f"the {traces} held out of {folders.get('trace_dir', 'trace_dir')}"
+        if params.test_sessions == "per_trace":
+            return f"one session from the start of each of {where}"
+        return f"{num} draws (trace, random offset) of {where}"
 
     def validate_inputs(self, inputs: Inputs, params: ABRParams) -> None:
         time, bw = (
@@ -321,54 +502,37 @@ class ABR(InputDrivenEnv):
     ) -> tuple[jax.Array, ABRState, jax.Array, jax.Array, dict[str, jax.Array]]:
         link, live, chunk = state.link, ~state.done, state.chunk
         bitrate = jnp.clip(jnp.asarray(action).astype(jnp.int32), 0, params.num_bitrates - 1)
-        nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
-
-        # The last step's wait and this request's RTT are one stretch of idle trace time.
-        position = _idle(link, state.position, state.idle_s + params.link_rtt_s)
-        position, transfer = _download(link, position, nbytes)
-        download = params.link_rtt_s + transfer
-        rebuffer = jnp.maximum(download - state.buffer_s, 0.0)
-        buffer = jnp.maximum(state.buffer_s - download, 0.0) + params.chunk_duration_s
-        excess = jnp.maximum(buffer - params.buffer_cap_s, 0.0)
-        quantum = params.drain_quantum_s
-        sleep = jnp.where(
-            quantum > 0, jnp.ceil(excess / jnp.where(quantum > 0, quantum, 1.0)) * quantum, excess
-        )
-        buffer = buffer - sleep
-
-        mbps = params.bitrates_mbps
-        change = jnp.where(chunk > 0, jnp.abs(mbps[bitrate] - mbps[state.last_bitrate]), 0.0)
-        reward = (
-            mbps[bitrate] - params.rebuffer_penalty * rebuffer - params.smoothness_penalty * change
-        )
-        throughput = nbytes / _BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
+        t = _transition(
+            link, params, state.position, state.idle_s, state.buffer_s, chunk,
+            state.last_bitrate, bitrate,
+        )  # fmt: skip
         new = ABRState(
             inputs=state.inputs,
             link=link,
             start=state.start,
-            position=position,
-            idle_s=sleep,
+            position=t.position,
+            idle_s=t.sleep_s,
             chunk=chunk + 1,
-            buffer_s=buffer,
+            buffer_s=t.buffer_s,
             last_bitrate=bitrate,
-            throughput_mbps=jnp.append(state.throughput_mbps[1:], throughput),
-            download_time_s=jnp.append(state.download_time_s[1:], download),
+            throughput_mbps=jnp.append(state.throughput_mbps[1:], t.throughput_mbps),
+            download_time_s=jnp.append(state.download_time_s[1:], t.download_time_s),
             done=chunk + 1 >= params.num_chunks,
         )
         new = where_done(state.done, state, new)
-        wall = _elapsed(link, state.start, position) + sleep
+        wall = _elapsed(link, state.start, t.position) + t.sleep_s
         zero_if_done = lambda x: jnp.where(live, x, jnp.zeros_like(x))
         info = {
             "chunk": chunk,
             "bitrate_kbps": zero_if_done(params.bitrates_kbps[bitrate]),
-            "rebuffer_s": zero_if_done(rebuffer),
-            "buffer_s": zero_if_done(buffer),
-            "download_time_s": zero_if_done(download),
-            "throughput_mbps": zero_if_done(throughput),
-            "sleep_s": zero_if_done(sleep),
+            "rebuffer_s": zero_if_done(t.rebuffer_s),
+            "buffer_s": zero_if_done(t.buffer_s),
+            "download_time_s": zero_if_done(t.download_time_s),
+            "throughput_mbps": zero_if_done(t.throughput_mbps),
+            "sleep_s": zero_if_done(t.sleep_s),
             "wall_time_s": zero_if_done(wall),
         }
-        return self._observation(new, params), new, zero_if_done(reward), new.done, info
+        return self._observation(new, params), new, zero_if_done(t.reward), new.done, info
 
     def _observation(self, state: ABRState, params: ABRParams) -> jax.Array:
         chunk = state.chunk
