@@ -28,20 +28,25 @@ costs O(num_servers + log num_jobs), independent of how many jobs are queued.
 
 The state does not grow with the episode. The bookings live in a calendar of ``window``
 intervals (default 512), a ring indexed by ``m % window`` whose rows are cleared once read; a
-job that will finish ``window`` or more arrivals ahead (a huge job, a long queue) is kept
-instead as a *far* booking, ``(arrival time, sojourn)``, in its server's FIFO ring of
-``max_queue`` entries (default 256). FIFO without preemption keeps each ring in completion
-order, so only a ring's oldest entry can finish next: a step checks those (one per server,
-no search), and the few far jobs that finish in its interval leave their ring there, exactly
-as booked ones would, in a loop (one a round) that runs only while one is due (under ``vmap``:
-in some env of the batch); on the last step every far job left is due. Episodes of at most
-``window`` jobs need no far bookings (the calendar is the whole episode), so they carry no
-rings, and their step is the plain booking above. The one limit is ``max_queue``: a server
-with more far bookings than that sets ``overflow``, after which every reward of the episode is
-NaN (``info["queue_overflow"]``), never a wrong number; make the env with a larger
-``max_queue`` (or ``window``). The state takes about ``window * (2 * K + 4) + 8 * K *
-max_queue`` bytes with K servers (counts take 4 bytes past 32,767 jobs;
-``benchmarks/env_throughput.py`` prints it).
+job that will finish ``window`` or more arrivals ahead (a huge job, a long queue) is booked
+instead as a *far* booking in its server's FIFO ring of ``max_queue`` entries (default 256).
+An entry is ``(m, jobs, their summed completion - arrival_time[m])``: a far job that finishes
+in the same interval as its server's last entry joins that entry. FIFO without preemption
+keeps each ring in completion order, so its intervals strictly increase from its oldest entry,
+and at most one entry a server, its oldest, finishes in any interval: a step compares one
+interval per server with its own (no search, no loop) and adds the entries that finish now to
+the calendar's row, exactly as booked ones would be. Every job still in the system after the
+last arrival finishes in the last interval, so the last step needs nothing more. Episodes of at
+most ``window`` jobs need no far bookings (the calendar is the whole episode), so they carry no
+rings, and their step is the plain booking above. The one limit is ``max_queue``: a far job
+that would start a new entry in a ring already holding ``max_queue`` entries sets
+``overflow``, after which every reward of the episode is NaN (``info["queue_overflow"]``),
+never a wrong number, and ``train`` stops at the first NaN return naming ``max_queue``
+(``nan_reward_cause``); make the env with a larger ``max_queue`` (or ``window``), or with
+``window=num_jobs``, which never overflows (the whole-episode calendar: O(num_jobs) state, and
+the fastest step on long episodes, docs/RESULTS.md). The state takes about
+``window * (2 * K + 4) + 12 * K * max_queue`` bytes with K servers (counts take 4 bytes past
+32,767 jobs; ``benchmarks/env_throughput.py`` prints it).
 
 Times are never accumulated: work left is kept per server relative to now, with compensated
 sums, and every time is compared as a difference of arrival times (neighbouring absolute
@@ -154,12 +159,14 @@ class LoadBalanceState:
     completions: jax.Array  # int[window, K]: jobs of server k finishing in interval m
     partial: jax.Array  # f32[window]: sum of (completion - arrival_time[m]) over interval m
     # Far bookings, per server a FIFO ring: far[k, (far_head[k] + i) % max_queue] for
-    # i < far_count[k], each (arrival time of the job, its sojourn); far_first[k] is a copy
-    # of the oldest.
-    far: jax.Array  # f32[K, max_queue, 2]
+    # i < far_count[k], each entry (interval m, jobs, the float32 bits of their summed
+    # completion - arrival_time[m]), m strictly increasing; far_first[k] and far_last[k] are
+    # copies of the oldest and the newest entry.
+    far: jax.Array  # i32[K, max_queue, 3]
     far_head: jax.Array  # i32[K]
-    far_count: jax.Array  # i32[K]
-    far_first: jax.Array  # f32[K, 2]
+    far_count: jax.Array  # i32[K]: entries (each of one or more jobs)
+    far_first: jax.Array  # i32[K, 3]
+    far_last: jax.Array  # i32[K, 3]
     overflow: jax.Array  # bool: a ring outgrew max_queue; every reward from then on is NaN
     done: jax.Array  # bool
 
@@ -272,10 +279,11 @@ class LoadBalance(InputDrivenEnv):
             queue_length=jnp.zeros(k, jnp.int32),
             completions=jnp.zeros((w, k), _count_dtype(params.num_jobs)),
             partial=jnp.zeros(w, jnp.float32),
-            far=jnp.zeros((k, params.max_queue, 2), jnp.float32),
+            far=jnp.zeros((k, params.max_queue, 3), jnp.int32),
             far_head=jnp.zeros(k, jnp.int32),
             far_count=jnp.zeros(k, jnp.int32),
-            far_first=jnp.zeros((k, 2), jnp.float32),
+            far_first=jnp.zeros((k, 3), jnp.int32),
+            far_last=jnp.zeros((k, 3), jnp.int32),
             overflow=jnp.bool_(False),
             done=jnp.bool_(False),
         )
@@ -313,7 +321,13 @@ class LoadBalance(InputDrivenEnv):
             partial = state.partial.at[m].add(jnp.where(live, excess, 0.0))
             finishing = completions[j].astype(jnp.int32)
             partial_j = partial[j]
-            far_state = (state.far, state.far_head, state.far_count, state.far_first)
+            far_state = (
+                state.far,
+                state.far_head,
+                state.far_count,
+                state.far_first,
+                state.far_last,
+            )
             overflow = state.overflow
         else:
             completions, partial, finishing, partial_j, far_state, overflow = self._ring_step(
@@ -328,7 +342,7 @@ class LoadBalance(InputDrivenEnv):
         idle = work + (error + served_error) <= 0.0
         work, error = _fast_two_sum(work, error + served_error)
         work, error = jnp.where(idle, 0.0, work), jnp.where(idle, 0.0, error)
-        far, far_head, far_count, far_first = far_state
+        far, far_head, far_count, far_first, far_last = far_state
         new = LoadBalanceState(
             inputs=state.inputs,
             job=jnp.where(live, jnp.minimum(j + 1, last_job), j),
@@ -341,6 +355,7 @@ class LoadBalance(InputDrivenEnv):
             far_head=far_head,
             far_count=far_count,
             far_first=far_first,
+            far_last=far_last,
             overflow=overflow,
             done=state.done | is_last,
         )
@@ -358,17 +373,8 @@ class LoadBalance(InputDrivenEnv):
         """``step``'s bookkeeping when the calendar is a ring of ``window`` < ``num_jobs``
         intervals: (completions, partial, jobs of each server finishing in interval j,
         their time in it, the far rings, overflow)."""
-        arrival = state.inputs.arrival_time
-        k, w, capacity, last_job = (
-            params.num_servers,
-            params.window,
-            params.max_queue,
-            params.num_jobs - 1,
-        )
+        k, w, capacity = params.num_servers, params.window, params.max_queue
         j, live = state.job, ~state.done
-        is_last = j == last_job
-        now = arrival[j]
-        next_arrival = arrival[jnp.minimum(j + 1, last_job)]
         servers = jnp.arange(k)
         # The row read in the last step (interval j - 1) is cleared for interval j - 1 + w,
         # before this step books anything. Its reads came in the last step and its writes
@@ -384,42 +390,45 @@ class LoadBalance(InputDrivenEnv):
         )
         partial = partial.at[jnp.where(near, row, w)].add(jnp.where(live, excess, 0.0), mode="drop")
 
-        # A far job joins its server's ring (written past the end, and dropped, if not far).
+        # Far bookings, merged by finishing interval: each server's ring holds entries
+        # (interval m, jobs, bits of their summed excess), m strictly increasing from the
+        # head, so at most one entry a server finishes in interval j: its head.
+        count = state.far_count
+        first_m, first_n = state.far_first[:, 0], state.far_first[:, 1]
+        first_x = jax.lax.bitcast_convert_type(state.far_first[:, 2], jnp.float32)
+        due = (count > 0) & (first_m == j) & live
+        late_jobs = jnp.where(due, first_n, 0)
+        late_time = jnp.sum(jnp.where(due, first_x, 0.0))
+        head = _wrap(state.far_head + due, capacity)
+        count = count - due
+        far_first = state.far_first
+
+        # A far job joins its server's ring: into its last entry if that finishes in the
+        # same interval, else as a new entry (written past the end, and dropped, if not far).
         push = live & ~near
-        count_s = jnp.sum(jnp.where(chosen, state.far_count, 0))
-        full = count_s == capacity
-        tail = _wrap(jnp.sum(jnp.where(chosen, state.far_head, 0)) + count_s, capacity)
-        booking = jnp.stack([now, sojourn])
-        far = state.far.at[server, jnp.where(push & ~full, tail, capacity)].set(
-            booking, mode="drop"
+        count_s = jnp.sum(jnp.where(chosen, count, 0))
+        last = jnp.sum(jnp.where(chosen[:, None], state.far_last, 0), axis=0)
+        merge = (count_s > 0) & (last[0] == m)
+        full = (count_s == capacity) & ~merge
+        at = _wrap(jnp.sum(jnp.where(chosen, head, 0)) + count_s - merge, capacity)
+        last_x = jax.lax.bitcast_convert_type(last[2], jnp.float32)
+        x = jnp.where(merge, last_x + excess, excess)
+        entry = jnp.stack(
+            [m, jnp.where(merge, last[1] + 1, 1), jax.lax.bitcast_convert_type(x, jnp.int32)]
         )
+        far = state.far.at[server, jnp.where(push & ~full, at, capacity)].set(entry, mode="drop")
         joined = chosen & push & ~full
-        far_first = jnp.where((joined & (state.far_count == 0))[:, None], booking, state.far_first)
-        far_count = state.far_count + joined
+        far_last = jnp.where(joined[:, None], entry, state.far_last)
+        far_first = jnp.where(
+            (joined & ((count == 0) | (merge & (count == 1))))[:, None], entry, far_first
+        )
+        far_count = count + (joined & ~merge)
+        # The new heads of the rings that lost theirs, read after the write (in place).
+        far_first = jnp.where(
+            due[:, None], far[servers, jnp.minimum(head, capacity - 1)], far_first
+        )
         overflow = state.overflow | (push & full)
 
-        # Far jobs that finish in interval j (usually none; on the last step, all that are
-        # left) leave their ring here, oldest first at each server, one a loop round; the loop
-        # runs only while one is due (in some env of the batch). ``far`` goes through the loop
-        # unchanged, so that XLA updates it in place instead of copying it.
-        def ending(loop):
-            far_count, far_first = loop[1], loop[3]
-            ends_now = ~(next_arrival - far_first[:, 0] < far_first[:, 1])  # as the search's
-            return (far_count > 0) & (ends_now | is_last) & live
-
-        def leave(loop):
-            far, far_count, far_head, far_first, jobs, time = loop
-            first = _first_true(ending(loop))
-            left = servers == first
-            time = time + jnp.sum(jnp.where(left, far_first[:, 1] - (now - far_first[:, 0]), 0.0))
-            far_head = jnp.where(left, _wrap(far_head + 1, capacity), far_head)
-            head = jnp.sum(jnp.where(left, far_head, 0))
-            far_first = jnp.where(left[:, None], far[first, head], far_first)
-            return far, far_count - left, far_head, far_first, jobs + left, time
-
-        loop = (far, far_count, state.far_head, far_first, jnp.zeros(k, jnp.int32), 0.0)
-        loop = jax.lax.while_loop(lambda loop: jnp.any(ending(loop)), leave, loop)
-        far, far_count, far_head, far_first, late_jobs, late_time = loop
         finishing = completions[row_j].astype(jnp.int32) + late_jobs
         partial_j = partial[row_j] + late_time
         return (
@@ -427,7 +436,7 @@ class LoadBalance(InputDrivenEnv):
             partial,
             finishing,
             partial_j,
-            (far, far_head, far_count, far_first),
+            (far, head, far_count, far_first, far_last),
             overflow,
         )
 
@@ -484,8 +493,10 @@ class LoadBalance(InputDrivenEnv):
             return None
         return (
             f"{self.name} returns NaN rewards once a server holds more than max_queue="
-            f"{params.max_queue} jobs that finish window={params.window} or more arrivals "
-            f"ahead (info['queue_overflow']); make it with a larger max_queue (env_kwargs)"
+            f"{params.max_queue} far bookings (jobs that finish window={params.window} or more "
+            f"arrivals ahead, one booking per interval they finish in; info['queue_overflow']); "
+            f"make it with a larger max_queue, or window=num_jobs, which never overflows "
+            f"(env_kwargs)"
         )
 
 

@@ -420,16 +420,27 @@ def test_ring_against_reference(num_servers, load):
     actions = np.random.default_rng(num_servers).integers(0, num_servers, 300)
     run_both(h, arrival, size, fixed(actions), exact=False)
     run_both(h, arrival, size, by_heuristic("earliest_finish"), exact=False)
-    # The far rings were used, and more than one far job left a ring in some interval.
+    # The far rings were used, jobs shared an entry, and more than one far job left the rings
+    # in some interval.
     _, state = h.env.reset(KEY, h.params, Inputs.create(arrival, size))
-    most, left_together = 0, 0
+    most, shared, left_together = 0, 0, 0
     for action in actions:
-        before = np.asarray(state.far_count).sum()
+        before = _far_jobs(state)
         _, state, _, _, _ = h.step(state, jnp.int32(action), h.params)[:5]
-        far = np.asarray(state.far_count).sum()
-        most = max(most, far)
-        left_together = max(left_together, before - far)
-    assert most >= 3 and left_together >= 2, (most, left_together)
+        most = max(most, _far_jobs(state))
+        shared = max(shared, int(np.asarray(state.far_last)[:, 1].max()))
+        left_together = max(left_together, before - _far_jobs(state))
+    assert most >= 3 and shared >= 2 and left_together >= 2, (most, shared, left_together)
+    assert _far_jobs(state) == 0  # the last step took every far job
+
+
+def _far_jobs(state) -> int:
+    """Jobs in the far rings of one env's state (an entry holds one or more)."""
+    far, head, count = (np.asarray(x) for x in (state.far, state.far_head, state.far_count))
+    capacity = far.shape[1]
+    return sum(
+        int(far[k, (head[k] + i) % capacity, 1]) for k in range(len(count)) for i in range(count[k])
+    )
 
 
 def _episodes(env, params, inputs, actions):

@@ -659,5 +659,5 @@ def test_queue_overflow_stops_training_naming_max_queue(tmp_path):
     run before any update, and the error says which limit to raise."""
     env_kwargs = {**TINY_ENVS["load_balance_2"], "window": 2, "max_queue": 1}
     cfg = tiny_config(env_kwargs=env_kwargs)
-    with pytest.raises(TrainingDiverged, match=r"not finite\. Perhaps .*max_queue=1 jobs"):
+    with pytest.raises(TrainingDiverged, match=r"not finite\. Perhaps .*max_queue=1 far bookings"):
         train(cfg, run_dir=tmp_path / "r")
