@@ -226,6 +226,10 @@ class TrainConfig:
     """Evaluate on the test inputs every this many iterations."""
     eval_mode: Literal["sample", "greedy"] = "sample"
     """Test with actions sampled from the policy or with its most likely action (greedy)."""
+    heuristics: Literal["all", "deployable", "none"] = "all"
+    """The env's heuristics tested beside the policy at the start of a run (heuristics.json,
+    the figures' lines) and by evaluate: all; deployable (no oracle: abr's oracle_mpc, which
+    reads the future trace, takes minutes on a CPU); or none."""
 
     # --- speed ---
     unroll: int = 1

@@ -48,10 +48,21 @@ def policy_test_returns(trainer: Trainer, policy: RolloutPolicy, test_inputs: An
     return episode_returns(test_trajectories(trainer, policy, test_inputs))
 
 
+def selected_heuristics(cfg: TrainConfig) -> dict[str, env_heuristics.HeuristicPolicy]:
+    """The heuristics of ``cfg.env`` that ``cfg.heuristics`` selects, by name."""
+    every = env_heuristics.for_env(cfg.env)
+    if cfg.heuristics == "none":
+        return {}
+    if cfg.heuristics == "deployable":
+        return {k: h for k, h in every.items() if not env_heuristics.is_oracle(h)}
+    return every
+
+
 def heuristic_test_returns(trainer: Trainer, test_inputs: Any) -> dict[str, np.ndarray]:
-    """``{heuristic: its test returns}`` for every heuristic of the trainer's environment."""
+    """``{heuristic: its test returns}`` for the heuristics of the trainer's environment that
+    its config's ``heuristics`` selects (all, the deployable ones: no oracle, or none)."""
     out = {}
-    for name, h in env_heuristics.for_env(trainer.cfg.env).items():
+    for name, h in selected_heuristics(trainer.cfg).items():
         policy = lambda z, h=h: policy_test_returns(trainer, trainer.heuristic_policy(h), z)
         out[name] = np.asarray(jax.jit(policy)(test_inputs))
     return out
@@ -194,7 +205,8 @@ def evaluate(
     on another trace set.
     Returns ``{"policy": {"mean": ..., "std": ..., "returns": [...]}, heuristic: {...}}``, a
     dict that prints as a table (``Scores``; an oracle heuristic is flagged ``"oracle"`` and
-    left out of the best heuristic). Parameters that are not this config's policy's (another
+    left out of the best heuristic). The heuristics are those ``cfg.heuristics`` selects
+    (``heuristics=False``: none). Parameters that are not this config's policy's (another
     env or network size, several seeds' stacked, None: ``check_params``) or that hold NaN or
     inf are refused with a ``ValueError`` saying what is wrong, before any rollout.
     """
@@ -244,6 +256,7 @@ __all__ = [
     "evaluate_heuristics",
     "expected_params",
     "gap",
+    "selected_heuristics",
     "heuristic_test_returns",
     "policy_test_returns",
     "test_key",

@@ -442,6 +442,9 @@ def test_resume_fewer_iterations(tmp_path, capsys):
     run_dir = tmp_path / "r"
     tiny_checkpoint(run_dir, tiny_config(num_iterations=6), 6)
     before = (run_dir / "config.json").read_text()
+    # The env's parameters (make_params) are built before the check, with a few scalar
+    # conversions that XLA compiles the first time in a process: not the work this test means.
+    tiny_config().make_env()
     with no_compilation():
         assert cli.main(["--resume", str(run_dir), "--num-iterations", "2"]) == 2
     assert re.fullmatch(

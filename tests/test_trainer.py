@@ -67,10 +67,26 @@ TRAINING_CASES = [
 def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
     """From each env's preset (idb_jax.presets), at small shapes."""
     k = {"rollouts_per_input": 1} if baseline == "future" else {}
+    if env == "abr":  # the oracle MPC is tested by test_abr.py; here it would cost ~15 s a case
+        k["heuristics"] = "deployable"
     result = train(tiny_config(preset=env, baseline=baseline, num_iterations=2, eval_every=2, **k))
     for name, values in result.metrics.items():
         assert np.all(np.isfinite(values)), name
     assert np.all(np.isfinite(result.evaluations["test_return"]))
+    if env == "abr":
+        assert "robust_mpc" in result.heuristics and "oracle_mpc" not in result.heuristics
+
+
+def test_heuristics_field_selects_all_the_deployable_ones_or_none():
+    from idb_jax.evaluate import selected_heuristics
+
+    every = set(selected_heuristics(tiny_config(preset="abr")))
+    assert {"robust_mpc", "bola", "oracle_mpc"} <= every
+    deployable = selected_heuristics(tiny_config(preset="abr", heuristics="deployable"))
+    assert set(deployable) == every - {"oracle_mpc"}
+    assert selected_heuristics(tiny_config(preset="abr", heuristics="none")) == {}
+    lb = tiny_config("load_balance_2", heuristics="deployable")  # no oracle there: all of them
+    assert set(selected_heuristics(lb)) == set(selected_heuristics(lb.replace(heuristics="all")))
 
 
 def test_evaluate_scores_policy_and_heuristics_on_the_same_test_inputs():
