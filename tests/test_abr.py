@@ -1138,3 +1138,96 @@ def test_relative_test_trace_dir(tmp_path, monkeypatch, capsys):
         r"earlier iterations trained or tested\. .* --allow-config-change .*\n",
         capsys.readouterr().err,
     )
+
+
+# --- randomized synthetic traces, mixed into the training draws ----------------------------------
+ROUGH = dict(
+    synthetic_scale=[0.5, 2.0], synthetic_volatility=[0.5, 2.0], synthetic_outage_rate=[1.0, 6.0]
+)
+
+
+def test_randomized_synthetic_traces_match_the_reference():
+    params = envs.make("abr", input_source="synthetic", **ROUGH).default_params
+    r, length = params.randomization, params.max_trace_len
+    keys = jax.random.split(jax.random.key(5), 6)
+    drawn = jax.jit(jax.vmap(ENV.sample_inputs, in_axes=(0, None)))(keys, params)
+    outages = 0
+    for i, key in enumerate(keys):
+        base = abr.sample_synthetic(key, params.synthetic, length)
+        d = abr.synthetic.draw_randomization(jax.random.fold_in(key, 1), r, length)
+        assert 0.5 <= float(d.scale) <= 2.0 and 0.5 <= float(d.volatility) <= 2.0
+        expected = ref.randomized_bandwidth(
+            np.asarray(base.bandwidth_mbps, np.float64).tolist(), float(d.scale),
+            float(d.volatility), np.asarray(d.outage_starts).tolist(), r.outage_s, r.sample_s,
+            r.outage_mbps,
+        )  # fmt: skip
+        np.testing.assert_allclose(drawn.bandwidth_mbps[i], expected, rtol=1e-4)
+        np.testing.assert_array_equal(drawn.time_s[i], base.time_s)
+        outages += int(np.sum(d.outage_starts))
+    assert outages > 0  # the outage path was exercised
+    one = jax.tree.map(lambda x: x[np.argmax(np.min(drawn.bandwidth_mbps, axis=1) < 0.06)], drawn)
+    assert float(np.min(one.bandwidth_mbps)) == pytest.approx(r.outage_mbps)
+    check_against_reference(params, one, random_actions(5))  # the env through an outage
+
+
+def test_randomization_off_and_fraction_zero_change_nothing():
+    keys = jax.random.split(jax.random.key(3), 4)
+    draw = jax.vmap(ENV.sample_inputs, in_axes=(0, None))
+    synthetic = PARAMS.replace(input_source="synthetic")
+    plain = jax.vmap(abr.sample_synthetic, in_axes=(0, None, None))
+    expected = plain(keys, synthetic.synthetic, synthetic.max_trace_len)
+    for a, b in zip(jax.tree.leaves(draw(keys, synthetic)), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rough = envs.make("abr", **ROUGH).default_params  # changes only synthetic draws: none here
+    for a, b in zip(
+        jax.tree.leaves(draw(keys, rough)), jax.tree.leaves(draw(keys, PARAMS)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_synthetic_fraction_mixes_synthetic_draws_into_the_training_draws():
+    params = envs.make("abr", synthetic_fraction=0.25, **ROUGH).default_params
+    keys = jax.random.split(jax.random.key(8), 400)
+    drawn = jax.jit(jax.vmap(ENV.sample_inputs, in_axes=(0, None)))(keys, params)
+    parts = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+    picked = np.asarray(jax.vmap(jax.random.uniform)(parts[:, 0])) < 0.25
+    assert abs(picked.mean() - 0.25) < 4 * math.sqrt(0.25 * 0.75 / 400)
+    length = params.max_trace_len
+    synthetic = jax.vmap(abr.sample_randomized, in_axes=(0, None, None, None))(
+        parts[:, 1], params.synthetic, length, params.randomization
+    )
+    bank = jax.vmap(ENV.sample_inputs, in_axes=(0, None))(parts[:, 2], PARAMS)
+    for got, syn, real in zip(*map(jax.tree.leaves, (drawn, synthetic, bank)), strict=True):
+        want = np.where(picked.reshape((-1,) + (1,) * (np.ndim(got) - 1)), syn, real)
+        np.testing.assert_allclose(got, want, rtol=1e-6)  # compiled apart: float rounding
+    assert np.all(np.asarray(drawn.length)[picked] == length)  # synthetic: the whole bank length
+
+
+def test_randomization_extremes():
+    key = jax.random.key(2)
+    base = ENV.sample_inputs(key, PARAMS.replace(input_source="synthetic")).bandwidth_mbps
+    make = lambda **kw: envs.make("abr", input_source="synthetic", **kw).default_params
+    doubled = ENV.sample_inputs(key, make(synthetic_scale=[2, 2])).bandwidth_mbps
+    np.testing.assert_allclose(doubled, 2 * base, rtol=1e-5)
+    flat = ENV.sample_inputs(key, make(synthetic_volatility=[0, 0])).bandwidth_mbps
+    np.testing.assert_allclose(flat, np.exp(np.mean(np.log(base))), rtol=1e-5)
+    down = ENV.sample_inputs(key, make(synthetic_outage_rate=[60, 60])).bandwidth_mbps
+    np.testing.assert_allclose(down, 0.05)  # an outage starts at every 1 s sample
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"synthetic_fraction": 1.5}, r"synthetic_fraction must be a number in \[0, 1\]"),
+        ({"synthetic_fraction": 0.5, "input_source": "synthetic"}, "needs input_source='train'"),
+        ({"synthetic_scale": [2.0, 1.0]}, r"synthetic_scale must be a pair \(low, high\)"),
+        ({"synthetic_scale": [0.0, 1.0]}, r"synthetic_scale .* finite numbers > 0"),
+        ({"synthetic_volatility": 2.0}, r"synthetic_volatility must be a list of 2 finite"),
+        ({"synthetic_outage_rate": [-1, 1]}, r"synthetic_outage_rate .* >= 0"),
+        ({"synthetic_outage_s": 0}, r"synthetic_outage_s must be a number > 0"),
+        ({"synthetic_outage_mbps": math.inf}, r"synthetic_outage_mbps must be a finite number"),
+    ],
+)
+def test_randomization_refuses_bad_parameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        envs.make("abr", **kwargs)

@@ -90,7 +90,13 @@ from envs.abr.heuristics import (
     robust_mpc_throughput,
 )
 from envs.abr.heuristics import _plans as _plans  # used by tests
-from envs.abr.synthetic import SyntheticModel, fit_synthetic, sample_synthetic
+from envs.abr.synthetic import (
+    Randomization,
+    SyntheticModel,
+    fit_synthetic,
+    sample_randomized,
+    sample_synthetic,
+)
 from envs.abr.synthetic import _window_means as _window_means  # used by tests
 from envs.abr.traces import (
     DATA_DIR,
@@ -129,6 +135,7 @@ __all__ = [
     "ABRState",
     "Inputs",
     "Link",
+    "Randomization",
     "SyntheticModel",
     "TracePosition",
     "bola",
@@ -152,6 +159,7 @@ __all__ = [
     "robust_mpc",
     "resample_trace",
     "robust_mpc_throughput",
+    "sample_randomized",
     "sample_synthetic",
     "split_train_test",
     "window_means",

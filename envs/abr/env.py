@@ -30,6 +30,7 @@ repeatability means. Where in the trace each download ends is ``envs.abr.clock``
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from pathlib import Path
@@ -50,7 +51,13 @@ from envs.abr.clock import (
     _make_link,
     _start_position,
 )
-from envs.abr.synthetic import SyntheticModel, fit_synthetic, sample_synthetic
+from envs.abr.synthetic import (
+    Randomization,
+    SyntheticModel,
+    check_randomization,
+    fit_synthetic,
+    sample_randomized,
+)
 from envs.abr.traces import (
     _BYTES_PER_MBIT,
     MAX_TRACE_LEN,
@@ -108,6 +115,10 @@ class ABRParams:
     num_bitrates: int = struct.field(pytree_node=False, default=len(BITRATES_KBPS))
     max_trace_len: int = struct.field(pytree_node=False, default=MAX_TRACE_LEN)
     input_source: str = struct.field(pytree_node=False, default="train")
+    # with input_source "train": the share of training draws that are synthetic traces
+    synthetic_fraction: float = struct.field(pytree_node=False, default=0.0)
+    # the random changes of each synthetic trace (envs.abr.synthetic.Randomization)
+    randomization: Randomization = struct.field(pytree_node=False, default=Randomization())
     test_sessions: str = struct.field(pytree_node=False, default="sample")  # TEST_SESSIONS
     train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
@@ -305,9 +316,38 @@ class ABR(InputDrivenEnv):
         rebuffer_penalty: float = 4.3,
         smoothness_penalty: float = 1.0,
         synthetic_states: int = 8,
+        synthetic_fraction: float = 0.0,
+        synthetic_scale: tuple[float, float] = (1.0, 1.0),
+        synthetic_volatility: tuple[float, float] = (1.0, 1.0),
+        synthetic_outage_rate: tuple[float, float] = (0.0, 0.0),
+        synthetic_outage_s: float = 4.0,
+        synthetic_outage_mbps: float = 0.05,
     ) -> ABRParams:
         if input_source not in INPUT_SOURCES:
             raise ValueError(f"input_source must be one of {INPUT_SOURCES}, got {input_source!r}")
+        if (
+            isinstance(synthetic_fraction, bool)
+            or not isinstance(synthetic_fraction, int | float)
+            or not 0.0 <= synthetic_fraction <= 1.0
+        ):
+            raise ValueError(
+                f"abr parameter synthetic_fraction must be a number in [0, 1] (the share of "
+                f"training draws that are synthetic traces), got {synthetic_fraction!r}"
+            )
+        if synthetic_fraction and input_source != "train":
+            raise ValueError(
+                f"abr parameter synthetic_fraction mixes synthetic traces into the training "
+                f"traces' draws, so it needs input_source='train', got {input_source!r} "
+                f"(input_source='synthetic' draws synthetic traces only)"
+            )
+        randomization = check_randomization(
+            synthetic_scale,
+            synthetic_volatility,
+            synthetic_outage_rate,
+            synthetic_outage_s,
+            synthetic_outage_mbps,
+            sample_s=1.0,  # checked here, before any load; the fitted model's below
+        )
         if test_sessions is None:
             test_sessions = "sample" if test_trace_dir is None else "per_trace"
         if test_sessions not in TEST_SESSIONS:
@@ -380,6 +420,8 @@ class ABR(InputDrivenEnv):
         for i, t in enumerate(train or ()):
             folders += ((f"train_trace_dirs[{i}]", t.path, t.sha256),)
         log_probs = sets["train_log_probs"]
+        sample_s = float(sets["synthetic"]["sample_s"])
+        randomization = dataclasses.replace(randomization, sample_s=sample_s)
         f32 = jnp.float32
         return ABRParams(
             bitrates_kbps=jnp.asarray(BITRATES_KBPS, f32),
@@ -401,6 +443,8 @@ class ABR(InputDrivenEnv):
             num_bitrates=len(BITRATES_KBPS),
             max_trace_len=int(sets["max_len"]),
             input_source=input_source,
+            synthetic_fraction=float(synthetic_fraction),
+            randomization=randomization,
             test_sessions=test_sessions,
             train_names=sets["train_names"],
             test_names=sets["test_names"],
@@ -415,12 +459,21 @@ class ABR(InputDrivenEnv):
 
     # --- inputs ---------------------------------------------------------------------------------
     def sample_inputs(self, key: jax.Array, params: ABRParams) -> Inputs:
-        """A trace of ``params.input_source`` (see ``envs.abr.traces``)."""
+        """A trace of ``params.input_source`` (see ``envs.abr.traces``); with ``"train"`` and
+        a ``synthetic_fraction``, a synthetic trace instead with that probability."""
+        synthetic = lambda k: sample_randomized(
+            k, params.synthetic, params.max_trace_len, params.randomization
+        )
         if params.input_source == "synthetic":
-            return sample_synthetic(key, params.synthetic, params.max_trace_len)
+            return synthetic(key)
         if params.input_source == "test":
             return _sample_from_bank(key, params.test_traces)
-        return _sample_from_bank(key, params.train_traces, params.train_log_probs)
+        if not params.synthetic_fraction:
+            return _sample_from_bank(key, params.train_traces, params.train_log_probs)
+        k_pick, k_synthetic, k_bank = jax.random.split(key, 3)
+        pick = jax.random.uniform(k_pick) < params.synthetic_fraction
+        real = _sample_from_bank(k_bank, params.train_traces, params.train_log_probs)
+        return jax.tree.map(lambda a, b: jnp.where(pick, a, b), synthetic(k_synthetic), real)
 
     def test_traces(self, params: ABRParams) -> Inputs:
         """The held-out traces, batched, each from its start."""

@@ -300,3 +300,27 @@ def oracle_mpc(sim: ReferenceABR, horizon: int = 5) -> tuple[int, dict[tuple[int
 
 
 HEURISTICS = {"buffer_based": buffer_based, "bola": bola, "rate_based": rate_based}
+
+
+def randomized_bandwidth(
+    bandwidth: Sequence[float],
+    scale: float,
+    volatility: float,
+    outage_starts: Sequence[bool],
+    outage_s: float,
+    sample_s: float,
+    outage_mbps: float,
+) -> list[float]:
+    """A synthetic trace's bandwidth after its random changes (``envs.abr.synthetic``): each
+    sample's log-bandwidth moved ``volatility`` times as far from the trace's mean
+    log-bandwidth, times ``scale``; ``outage_mbps`` instead at any sample that an outage
+    started at most ``ceil(outage_s / sample_s) - 1`` samples before."""
+    logs = [math.log(b) for b in bandwidth]
+    mean = sum(logs) / len(logs)
+    covered = max(1, math.ceil(outage_s / sample_s - 1e-9))
+    out = []
+    for t, log_b in enumerate(logs):
+        in_outage = any(outage_starts[s] for s in range(max(0, t - covered + 1), t + 1))
+        changed = math.exp(mean + volatility * (log_b - mean)) * scale
+        out.append(outage_mbps if in_outage else changed)
+    return out
