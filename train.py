@@ -70,7 +70,11 @@ class RunOptions:
     """Also log to RUN/tensorboard (needs pip install -e '.[tensorboard]')."""
     progress: Literal["auto", "bar", "lines", "none"] = "auto"
     """auto: a progress bar on a terminal, one line per evaluation otherwise."""
-    sweep: Annotated[tuple[str, ...], tyro.conf.arg(metavar="FIELD=V1,V2,...")] = ()
+    sweep: Annotated[
+        tuple[tuple[str, ...], ...],
+        tyro.conf.UseAppendAction,
+        tyro.conf.arg(metavar="FIELD=V1,V2,..."),
+    ] = ()
     """FIELD=V1,V2,... (repeatable): every combination x --num-seeds in one program, e.g.
     --sweep entropy_start=1,0.1 (learning rates, entropy, ppo_clip, trpo_max_kl/cg_damping)."""
     test_trace_dir: Path | None = None
@@ -307,19 +311,28 @@ def sweep_report(cfg: TrainConfig, result) -> str:
     return "\n".join(lines)
 
 
-def parse_sweep(items: tuple[str, ...]) -> dict[str, list[float]]:
+def parse_sweep(groups: tuple[tuple[str, ...], ...]) -> dict[str, list[float]]:
+    """``{field: values}`` from every ``--sweep`` given (``--sweep a=1,2 b=3`` and ``--sweep
+    a=1,2 --sweep b=3`` alike); a field given twice is refused, not overwritten."""
     sweep = {}
-    for item in items:
+    for item in (item for group in groups for item in group):
         name, sep, values = item.partition("=")
         try:
             if not sep:
                 raise ValueError
-            sweep[name.strip().replace("-", "_")] = [float(v) for v in values.split(",")]
+            parsed = [float(v) for v in values.split(",")]
         except ValueError:
             raise ValueError(
                 f"--sweep takes FIELD=V1,V2,... with numbers, e.g. entropy_start=1,0.1; "
                 f"got {item!r}"
             ) from None
+        name = name.strip().replace("-", "_")
+        if name in sweep:
+            raise ValueError(
+                f"--sweep gives {name} twice ({','.join(map(str, sweep[name]))} and {values}); "
+                f"give each field once, with all its values: {name}=V1,V2,..."
+            )
+        sweep[name] = parsed
     return sweep
 
 

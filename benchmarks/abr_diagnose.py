@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     overrides = parse_assignments(args.set, parser)
     try:
-        sweep = parse_sweep(tuple(args.sweep))
+        sweep = parse_sweep((tuple(args.sweep),))
     except ValueError as e:
         parser.error(str(e))
     cfg = TrainConfig(

@@ -211,6 +211,17 @@ def test_cli_compare_refuses_bad_baselines_before_any_work(tmp_path, capsys, fla
     assert not (tmp_path / "runs").exists()  # no run folder was made
 
 
+def test_sweep_given_twice():
+    one = cli.parse([*TINY_FLAGS, "--sweep", "learning_rate=1e-3,1e-2", "entropy_start=0.1"])[1]
+    two = cli.parse(
+        [*TINY_FLAGS, "--sweep", "learning_rate=1e-3,1e-2", "--sweep", "entropy_start=0.1"]
+    )[1]
+    expected = {"learning_rate": [1e-3, 1e-2], "entropy_start": [0.1]}
+    assert cli.parse_sweep(one.sweep) == cli.parse_sweep(two.sweep) == expected
+    with pytest.raises(ValueError, match=r"--sweep gives learning_rate twice \(0.001 and 0.1\)"):
+        cli.parse_sweep((("learning_rate=1e-3",), ("learning_rate=0.1",)))
+
+
 def test_cli_resume_refuses_changed_hyperparameters(finished_run, capsys):
     path, _, _ = finished_run
     assert cli.main(["--resume", str(path), "--learning-rate", "0.5"]) == 2
