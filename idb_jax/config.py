@@ -134,6 +134,9 @@ class TrainConfig:
     """Iterations over which the entropy weight decays."""
     hidden_sizes: tuple[int, ...] = (64, 32)
     """Hidden layer sizes of the policy and value networks."""
+    policy_network: Literal["mlp", "pensieve"] = "mlp"
+    """The policy: an MLP of hidden_sizes, or (abr only) Pensieve's network, 1-D convolutions
+    over the 8-chunk histories."""
     reward_scale: float | None = None
     """Rewards are divided by this before computing returns; None: the env's typical reward
     (env.reward_scale) times the effective horizon 1 / (1 - gamma), so returns are O(1)."""
@@ -544,6 +547,11 @@ def validate(cfg: TrainConfig) -> None:
             f"num_value_networks",
         )
     _check(cfg.lstm_size >= 1, f"lstm_size must be >= 1, got {cfg.lstm_size}")
+    _check(
+        cfg.policy_network != "pensieve" or cfg.env == "abr",
+        f"policy_network='pensieve' is Pensieve's ABR network and reads abr's observation "
+        f"layout; env={cfg.env!r} takes policy_network='mlp'",
+    )
     _check(
         all(0.0 <= d < 1.0 for d in cfg.lstm_future_decays),
         f"lstm_future_decays must each be in [0, 1), got {cfg.lstm_future_decays}",

@@ -49,6 +49,39 @@ class CategoricalPolicy(nn.Module):
         return MLP(self.hidden_sizes, self.num_actions, out_scale=0.01)(obs)
 
 
+class PensievePolicy(nn.Module):
+    """Pensieve's actor network (Mao et al., SIGCOMM 2017) on ``abr``'s observation layout.
+
+    1-D convolutions (``filters`` of width ``kernel``, ReLU) over the throughput history, the
+    download-time history and the next chunk's sizes, a dense layer of ``hidden`` units on each
+    of the three scalars (buffer, chunks left, last bitrate), one more on all of them, then the
+    logits. Pensieve reads its 8-chunk histories this way, where an MLP sees 8 unrelated
+    numbers; ``policy_network="pensieve"`` picks it (docs/CONFIG.md).
+    """
+
+    num_actions: int
+    history_len: int = 8
+    filters: int = 128
+    kernel: int = 4
+    hidden: int = 128
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        h = self.history_len
+        series = (obs[..., :h], obs[..., h : 2 * h], obs[..., 2 * h + 3 :])
+        scalars = obs[..., 2 * h : 2 * h + 3]
+
+        def conv(x: jax.Array) -> jax.Array:  # [..., L] -> [..., (L - kernel + 1) * filters]
+            y = nn.relu(nn.Conv(self.filters, (self.kernel,), padding="VALID")(x[..., None]))
+            return y.reshape(*y.shape[:-2], -1)
+
+        parts = [conv(x) for x in series]
+        parts += [nn.relu(nn.Dense(self.hidden)(scalars[..., i : i + 1])) for i in range(3)]
+        x = nn.relu(nn.Dense(self.hidden)(jnp.concatenate(parts, axis=-1)))
+        init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
+        return nn.Dense(self.num_actions, kernel_init=init)(x)  # small: starts near uniform
+
+
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian with a state-independent log standard deviation (as in TRPO)."""
 
@@ -119,9 +152,23 @@ class DiagonalGaussian(NamedTuple):
         )
 
 
-def make_policy_network(env: Any, env_params: Any, hidden_sizes: Sequence[int]):
+POLICY_NETWORKS = ("mlp", "pensieve")
+
+
+def make_policy_network(
+    env: Any, env_params: Any, hidden_sizes: Sequence[int], network: str = "mlp"
+):
     """The policy network and its distribution for an environment's action space (the
-    trainer turns them into a rollout policy, ``Trainer.policy``)."""
+    trainer turns them into a rollout policy, ``Trainer.policy``): an MLP of
+    ``hidden_sizes``, or with ``network="pensieve"`` (``abr`` only) ``PensievePolicy``."""
+    if network == "pensieve":
+        if env.name != "abr":
+            raise ValueError(f"policy_network='pensieve' reads abr's observation, not {env.name}'s")
+        # abr's observation: two histories, three scalars, one size per bitrate
+        actions = env.num_actions(env_params)
+        history, odd = divmod(env.observation_size(env_params) - 3 - actions, 2)
+        assert history >= 1 and not odd, "abr's observation layout changed"
+        return PensievePolicy(actions, history), Categorical()
     if env.discrete:
         return CategoricalPolicy(tuple(hidden_sizes), env.num_actions(env_params)), Categorical()
     return GaussianPolicy(tuple(hidden_sizes), env.action_size(env_params)), DiagonalGaussian()

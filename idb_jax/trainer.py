@@ -66,7 +66,7 @@ class Trainer:
         early = self.env.may_end_early if cfg.early_exit is None else cfg.early_exit
         self.early_exit = bool(early)
         self.policy_net, self.dist = make_policy_network(
-            self.env, self.env_params, cfg.hidden_sizes
+            self.env, self.env_params, cfg.hidden_sizes, cfg.policy_network
         )
         self.algo = make_algorithm(cfg, self.policy_net, self.dist)
         self.baseline = make_baseline(cfg)

@@ -73,6 +73,9 @@ CASES = [
      ValueError, r"rollouts_per_input must be even and >= 2, got 1"),
     ("group-k-1", lambda p: TrainConfig(baseline="group", rollouts_per_input=1), ValueError,
      r"needs rollouts_per_input >= 2"),
+    ("pensieve-on-another-env", lambda p: TrainConfig(policy_network="pensieve"), ValueError,
+     r"policy_network='pensieve' is Pensieve's ABR network .* env='load_balance' takes "
+     r"policy_network='mlp'"),
     ("multi-n-0", lambda p: TrainConfig(baseline="multi", num_value_networks=0), ValueError,
      r"num_value_networks >= 1, got 0"),
     ("multi-n-below-inputs",

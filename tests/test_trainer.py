@@ -238,3 +238,42 @@ def test_collapsed_policy(collapsing):
     assert re.search(pattern + r"for the last \d+ iterations \(seed 0\)", last), last
     warned = [w for w in caught if issubclass(w.category, PolicyStalledWarning)]
     assert len(warned) == 1 and "policy collapsed" in str(warned[0].message)
+
+
+def test_pensieve_policy_network_on_abr():
+    """Pensieve's network reads abr's layout: convolutions over the two 8-chunk histories and the
+    next sizes, dense layers on the three scalars; it starts near uniform, and each part of the
+    observation moves its logits."""
+    import jax.numpy as jnp
+
+    from idb_jax.networks import PensievePolicy
+
+    trainer = Trainer(tiny_config(preset="abr", policy_network="pensieve"))
+    assert isinstance(trainer.policy_net, PensievePolicy) and trainer.policy_net.history_len == 8
+    obs = jax.random.uniform(
+        jax.random.key(0), (4, trainer.env.observation_size(trainer.env_params))
+    )
+    params = trainer.policy_net.init(jax.random.key(1), obs)
+    kernels = {k: v["kernel"].shape for k, v in params["params"].items()}
+    assert [kernels[f"Conv_{i}"] for i in range(3)] == [(4, 1, 128)] * 3
+    assert kernels["Dense_3"] == ((5 + 5 + 3) * 128 + 3 * 128, 128)  # 8-4+1, 8-4+1, 6-4+1
+    logits = trainer.policy_net.apply(params, obs)
+    assert logits.shape == (4, 6) and float(jnp.max(jnp.abs(logits))) < 0.1
+    for part in (
+        slice(0, 8),
+        slice(8, 16),
+        slice(16, 17),
+        slice(17, 18),
+        slice(18, 19),
+        slice(19, 25),
+    ):
+        moved = trainer.policy_net.apply(params, obs.at[:, part].add(1.0))
+        assert not np.allclose(moved, logits, atol=0, rtol=1e-7), part
+
+
+@pytest.mark.slow
+def test_pensieve_policy_trains_on_abr():
+    cfg = tiny_config(preset="abr", policy_network="pensieve", heuristics="none", num_iterations=2)
+    result = train(cfg)
+    assert all(np.all(np.isfinite(v)) for v in result.metrics.values())
+    assert result.heuristics == {}
