@@ -73,6 +73,9 @@ CASES = [
      ValueError, r"rollouts_per_input must be even and >= 2, got 1"),
     ("group-k-1", lambda p: TrainConfig(baseline="group", rollouts_per_input=1), ValueError,
      r"needs rollouts_per_input >= 2"),
+    ("pensieve-on-another-env", lambda p: TrainConfig(policy_network="pensieve"), ValueError,
+     r"policy_network='pensieve' is Pensieve's ABR network .* env='load_balance' takes "
+     r"policy_network='mlp'"),
     ("multi-n-0", lambda p: TrainConfig(baseline="multi", num_value_networks=0), ValueError,
      r"num_value_networks >= 1, got 0"),
     ("multi-n-below-inputs",
@@ -442,6 +445,9 @@ def test_resume_fewer_iterations(tmp_path, capsys):
     run_dir = tmp_path / "r"
     tiny_checkpoint(run_dir, tiny_config(num_iterations=6), 6)
     before = (run_dir / "config.json").read_text()
+    # The env's parameters (make_params) are built before the check, with a few scalar
+    # conversions that XLA compiles the first time in a process: not the work this test means.
+    tiny_config().make_env()
     with no_compilation():
         assert cli.main(["--resume", str(run_dir), "--num-iterations", "2"]) == 2
     assert re.fullmatch(

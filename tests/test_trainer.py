@@ -67,10 +67,26 @@ TRAINING_CASES = [
 def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
     """From each env's preset (idb_jax.presets), at small shapes."""
     k = {"rollouts_per_input": 1} if baseline == "future" else {}
+    if env == "abr":  # the oracle MPC is tested by test_abr.py; here it would cost ~15 s a case
+        k["heuristics"] = "deployable"
     result = train(tiny_config(preset=env, baseline=baseline, num_iterations=2, eval_every=2, **k))
     for name, values in result.metrics.items():
         assert np.all(np.isfinite(values)), name
     assert np.all(np.isfinite(result.evaluations["test_return"]))
+    if env == "abr":
+        assert "robust_mpc" in result.heuristics and "oracle_mpc" not in result.heuristics
+
+
+def test_heuristics_field_selects_all_the_deployable_ones_or_none():
+    from idb_jax.evaluate import selected_heuristics
+
+    every = set(selected_heuristics(tiny_config(preset="abr")))
+    assert {"robust_mpc", "bola", "oracle_mpc"} <= every
+    deployable = selected_heuristics(tiny_config(preset="abr", heuristics="deployable"))
+    assert set(deployable) == every - {"oracle_mpc"}
+    assert selected_heuristics(tiny_config(preset="abr", heuristics="none")) == {}
+    lb = tiny_config("load_balance_2", heuristics="deployable")  # no oracle there: all of them
+    assert set(selected_heuristics(lb)) == set(selected_heuristics(lb.replace(heuristics="all")))
 
 
 def test_evaluate_scores_policy_and_heuristics_on_the_same_test_inputs():
@@ -222,3 +238,42 @@ def test_collapsed_policy(collapsing):
     assert re.search(pattern + r"for the last \d+ iterations \(seed 0\)", last), last
     warned = [w for w in caught if issubclass(w.category, PolicyStalledWarning)]
     assert len(warned) == 1 and "policy collapsed" in str(warned[0].message)
+
+
+def test_pensieve_policy_network_on_abr():
+    """Pensieve's network reads abr's layout: convolutions over the two 8-chunk histories and the
+    next sizes, dense layers on the three scalars; it starts near uniform, and each part of the
+    observation moves its logits."""
+    import jax.numpy as jnp
+
+    from idb_jax.networks import PensievePolicy
+
+    trainer = Trainer(tiny_config(preset="abr", policy_network="pensieve"))
+    assert isinstance(trainer.policy_net, PensievePolicy) and trainer.policy_net.history_len == 8
+    obs = jax.random.uniform(
+        jax.random.key(0), (4, trainer.env.observation_size(trainer.env_params))
+    )
+    params = trainer.policy_net.init(jax.random.key(1), obs)
+    kernels = {k: v["kernel"].shape for k, v in params["params"].items()}
+    assert [kernels[f"Conv_{i}"] for i in range(3)] == [(4, 1, 128)] * 3
+    assert kernels["Dense_3"] == ((5 + 5 + 3) * 128 + 3 * 128, 128)  # 8-4+1, 8-4+1, 6-4+1
+    logits = trainer.policy_net.apply(params, obs)
+    assert logits.shape == (4, 6) and float(jnp.max(jnp.abs(logits))) < 0.1
+    for part in (
+        slice(0, 8),
+        slice(8, 16),
+        slice(16, 17),
+        slice(17, 18),
+        slice(18, 19),
+        slice(19, 25),
+    ):
+        moved = trainer.policy_net.apply(params, obs.at[:, part].add(1.0))
+        assert not np.allclose(moved, logits, atol=0, rtol=1e-7), part
+
+
+@pytest.mark.slow
+def test_pensieve_policy_trains_on_abr():
+    cfg = tiny_config(preset="abr", policy_network="pensieve", heuristics="none", num_iterations=2)
+    result = train(cfg)
+    assert all(np.all(np.isfinite(v)) for v in result.metrics.values())
+    assert result.heuristics == {}
