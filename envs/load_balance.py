@@ -26,8 +26,11 @@ step ``j`` is then ``-((jobs_in_system - finishing_j) * gap_j + partial[j])``: j
 running at the next arrival contribute the whole gap, the others their partial time. Each step
 costs O(num_servers + log num_jobs), independent of how many jobs are queued.
 
-The state does not grow with the episode. The bookings live in a calendar of ``window``
-intervals (default 512), a ring indexed by ``m % window`` whose rows are cleared once read; a
+The state need not grow with the episode. The bookings live in a calendar of ``window``
+intervals (default: the whole episode, ``num_jobs``, the fastest step and one that never
+overflows; ``window=512``, say, bounds the state for long episodes or huge batches, where it
+would outgrow the caches or the memory), a ring indexed by ``m % window`` whose rows are
+cleared once read; a
 job that will finish ``window`` or more arrivals ahead (a huge job, a long queue) is booked
 instead as a *far* booking in its server's FIFO ring of ``max_queue`` entries (default 256).
 An entry is ``(m, jobs, their summed completion - arrival_time[m])``: a far job that finishes
@@ -171,8 +174,9 @@ class LoadBalanceState:
     done: jax.Array  # bool
 
 
-DEFAULT_WINDOW = 512
-"""``window`` when ``make_params`` is not given one (at most ``num_jobs``)."""
+BOUNDED_WINDOW = 512
+"""A ``window`` that bounds the state (not the default, which is ``num_jobs``): a state of about
+``BOUNDED_WINDOW * (2 * K + 4) + 12 * K * max_queue`` bytes whatever the episode's length."""
 
 DEFAULT_MAX_QUEUE = 256
 """``max_queue`` when ``make_params`` is not given one (at most ``num_jobs``)."""
@@ -215,7 +219,7 @@ class LoadBalance(InputDrivenEnv):
         for name, v in (("window", window), ("max_queue", max_queue)):
             if v is not None and (not isinstance(v, int | np.integer) or v < 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        window = min(int(DEFAULT_WINDOW if window is None else window), int(num_jobs))
+        window = int(num_jobs) if window is None else min(int(window), int(num_jobs))
         max_queue = min(int(DEFAULT_MAX_QUEUE if max_queue is None else max_queue), int(num_jobs))
         if window == num_jobs:  # the calendar holds the whole episode: nothing is ever far
             max_queue = 0
@@ -495,8 +499,8 @@ class LoadBalance(InputDrivenEnv):
             f"{self.name} returns NaN rewards once a server holds more than max_queue="
             f"{params.max_queue} far bookings (jobs that finish window={params.window} or more "
             f"arrivals ahead, one booking per interval they finish in; info['queue_overflow']); "
-            f"make it with a larger max_queue, or window=num_jobs, which never overflows "
-            f"(env_kwargs)"
+            f"make it with a larger max_queue, or without window (the default: the whole "
+            f"episode's calendar, which never overflows) (env_kwargs)"
         )
 
 

@@ -466,7 +466,9 @@ def test_ring_long_episodes_match_reference_and_whole_calendar(num_servers, load
     the whole-episode calendar's."""
     num_jobs, n = 3000, 3
     default = envs.make("load_balance", num_jobs=num_jobs).default_params
-    assert (default.window, default.max_queue) == (512, 256)
+    assert (default.window, default.max_queue) == (num_jobs, 0)  # the whole episode: no rings
+    bounded = envs.make("load_balance", num_jobs=num_jobs, window=512).default_params
+    assert (bounded.window, bounded.max_queue) == (512, 256)
     # room for every far job: the slow servers' queues grow without bound at these loads
     ring = envs.make(
         "load_balance",
@@ -535,15 +537,19 @@ def test_ring_overflow_gives_nan_never_a_wrong_reward():
 
 
 def test_state_size_does_not_grow_with_the_episode():
-    def state_bytes(num_jobs):
-        env = envs.make("load_balance", num_jobs=num_jobs)
+    """With a window (bounded state, opt-in); the default whole-episode calendar grows."""
+
+    def state_bytes(num_jobs, **window):
+        env = envs.make("load_balance", num_jobs=num_jobs, **window)
         z = jax.eval_shape(env.sample_inputs, KEY, env.default_params)
         _, state = jax.eval_shape(env.reset, KEY, env.default_params, z)
         return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state.replace(inputs=())))
 
-    assert state_bytes(1_000) == state_bytes(10_000) < 50_000
-    assert state_bytes(100_000) == state_bytes(1_000_000) < 70_000  # 4-byte counts
-    assert state_bytes(500) < state_bytes(1_000)  # a whole-episode calendar: 500 rows
+    bounded = {"window": 512}
+    assert state_bytes(1_000, **bounded) == state_bytes(10_000, **bounded) < 50_000
+    assert state_bytes(100_000, **bounded) == state_bytes(1_000_000, **bounded) < 70_000
+    assert state_bytes(500, **bounded) < state_bytes(1_000, **bounded)  # 500 rows: no rings
+    assert state_bytes(10_000) > 5 * state_bytes(10_000, **bounded)  # the default: the episode
 
 
 # --- validation ------------------------------------------------------------------------------
