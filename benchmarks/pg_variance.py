@@ -14,13 +14,35 @@ drawn from the N = ``num_value_networks`` sequences fixed before training, since
 has a value network only for those (``--inputs fresh`` draws new ones and leaves ``multi``
 out).
 
-Two statistics per baseline and checkpoint:
+Three statistics per baseline and checkpoint:
 
 * the trace of the covariance, ``mean_b ||g_b - mean g||^2`` (times B / (B - 1));
+* the trimmed trace: the same mean without the top 1 % of batches by that baseline's own
+  squared deviation ``||g_b - mean g||^2`` (``mean g`` stays the mean of all B batches).
+  With B batches (every seed's pooled) it drops ``ceil(B / 100)`` of them, so at least one,
+  when ``B >= 20``, and none below that (``trim_count``); with the ratio state/X of the
+  trimmed traces and its bootstrap 95 % interval;
 * the median over batches of the per-batch ratio ``||g_b^state - mean g^state||^2 /
   ||g_b^X - mean g^X||^2`` (how many times smaller the deviation of X's estimate is on the
   same batch), with a bootstrap 95 % interval over batches. Pareto(1.5) job sizes have
   infinite variance, so the trace is dominated by a few batches; the median is not.
+
+With k >= 2 rollouts per input (and n >= 2 inputs) the script also splits, per baseline, the
+variance of one rollout's gradient ``g_ij`` (input i, rollout j; scaled so that the batch's
+estimate is their mean) into two parts (``decompose``): ``between``, the trace of
+``Var_z E[g | z]``, the spread of the per-input mean gradient from one input to the next,
+which no baseline removes (an unbiased baseline leaves ``E[g | z]`` as it is; it is there even
+with a perfect one), and ``within``, ``E_z tr Var(g | z)``, what the policy's own actions add
+and the baseline does not explain. Per batch, ``within`` is the mean over the n inputs of the
+k rollouts' sample variance (divided by k - 1) and ``between`` the sample variance of the n
+per-input means (divided by n - 1) minus ``within / k``; the table prints their means over
+batches with bootstrap intervals and ``between_share``, the part of a batch's variance
+``(between + within / k) / n`` that is between inputs. The estimates are unbiased when the k
+rollouts of an input are independent given the input: true for ``none``, ``state``,
+``multi``, ``lstm`` and ``future``, not for ``group``, ``group_residual``, ``meta`` and
+``meta_head``, whose baseline for one rollout reads the other rollouts of its input. For
+those, a covariance c between two rollouts' gradients of one input moves c from ``within``
+into ``between`` (``within`` estimates ``sigma^2 - c``, ``between`` the true part plus c).
 
 With ``--train`` the policy also learns (the trainer's update with the ``--driver``
 baseline, default ``state``) and the checkpoints are points along that training run, as in
@@ -73,6 +95,8 @@ from idb_jax.trainer import TrainState, train_key
 
 BASELINES = ("none", *config.BASELINES)
 MEASURE_STREAM = 7  # measured batches: fold_in(key(seed), MEASURE_STREAM), apart from training
+TRIM_PERCENT = 1  # the trimmed trace drops the top 1 % of the batches (trim_count)
+PARTS = ("between", "within")  # the decomposition of the per-rollout gradient's variance
 
 
 class ProbeState(NamedTuple):
@@ -147,6 +171,7 @@ class Probe:
 
         def one(k):
             traj, batch = self.collect(ps, k, on_pool)
+            rollouts = batch.returns.shape[0] * batch.returns.shape[1]
             grads, stats = [], []
             for name in self.names:
                 if name == "none":
@@ -158,12 +183,18 @@ class Probe:
                 values = jax.lax.stop_gradient(values)
                 advantage = (batch.returns - values) * batch.mask
 
-                def surrogate(params, advantage=advantage):
-                    out = trainer.policy_net.apply(params, batch.obs)
-                    log_prob = trainer.dist.log_prob(out, traj.action)
-                    return masked_mean(log_prob * advantage, batch.mask)
+                def rollout_sum(params, obs, action, advantage):
+                    log_prob = trainer.dist.log_prob(trainer.policy_net.apply(params, obs), action)
+                    return jnp.sum(log_prob * advantage)
 
-                grads.append(ravel_pytree(jax.grad(surrogate)(ps.train.policy_params))[0])
+                def rollout_grad(obs, action, advantage):
+                    grad = jax.grad(rollout_sum)(ps.train.policy_params, obs, action, advantage)
+                    return ravel_pytree(grad)[0]
+
+                # per-rollout gradients g_ij [n, k, P], scaled so that their mean over the
+                # n k rollouts is the batch's estimate grad masked_mean(log pi * advantage)
+                per_rollout = jax.vmap(jax.vmap(rollout_grad))(batch.obs, traj.action, advantage)
+                grads.append(per_rollout * (rollouts / jnp.maximum(jnp.sum(batch.mask), 1.0)))
                 args = (batch.returns, values, batch.mask)
                 stats.append(
                     jnp.stack(
@@ -179,17 +210,45 @@ class Probe:
             )
             return jnp.stack(grads), jnp.stack(stats), spread
 
-        grads, stats, spread = jax.lax.map(one, jax.random.split(key, batches))
+        def reduce(k):  # one batch's estimate and its decomposition, per baseline
+            per_rollout, stats, spread = one(k)  # [baselines, n, k, P]
+            between, within = decompose(per_rollout)
+            return jnp.mean(per_rollout, axis=(1, 2)), stats, spread, between, within
+
+        grads, stats, spread, between, within = jax.lax.map(reduce, jax.random.split(key, batches))
         mean = jnp.mean(grads, axis=0)  # [baselines, P]
         deviation = jnp.sum((grads - mean) ** 2, axis=-1) * batches / (batches - 1)
         return {
             "deviation": deviation,  # [B, baselines]
+            "between": between,  # [B, baselines]: tr Var_z E[g_ij | z], one batch's estimate
+            "within": within,  # [B, baselines]: E_z tr Var(g_ij | z), one batch's estimate
             "mean_sq": jnp.sum(mean**2, axis=-1),  # [baselines]
             "explained_variance": stats[..., 0],
             "input_explained_variance": stats[..., 1],
             "within_input_explained_variance": stats[..., 2],
             "return_variance": spread,  # [B]
         }
+
+
+def decompose(per_rollout: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``[..., n, k, P]`` per-rollout gradients of one batch (n inputs x k rollouts) ->
+    per-batch estimates ``(between, within)`` of the trace of ``Var_z E[g_ij | z]`` and of
+    ``E_z tr Var(g_ij | z)``, shapes ``[...]``.
+
+    ``within`` is the mean over the n inputs of the unbiased variance (divided by k - 1) of
+    the k rollouts' gradients around their input's mean; ``between`` is the variance over the
+    n inputs (divided by n - 1) of the per-input mean gradients minus ``within / k``, since the
+    mean of k rollouts carries ``1/k`` of the within-input variance. Both are unbiased when
+    the rollouts of one input are independent given the input; NaN for k < 2 or n < 2."""
+    n, k = per_rollout.shape[-3], per_rollout.shape[-2]
+    if n < 2 or k < 2:
+        nan = jnp.full(per_rollout.shape[:-3], jnp.nan)
+        return nan, nan
+    per_input = jnp.mean(per_rollout, axis=-2)  # [..., n, P]
+    within = jnp.sum((per_rollout - per_input[..., None, :]) ** 2, axis=(-2, -1)) / (k - 1)
+    within = jnp.mean(within, axis=-1)
+    spread = jnp.sum((per_input - jnp.mean(per_input, axis=-2, keepdims=True)) ** 2, (-2, -1))
+    return spread / (n - 1) - within / k, within
 
 
 def run_probe(
@@ -238,9 +297,29 @@ def bootstrap_interval(
     return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
 
 
-def summarize(out: dict[str, np.ndarray], names: list[str], checkpoint: int) -> dict[str, Any]:
+def trim_count(batches: int) -> int:
+    """How many of B batches the trimmed trace drops: ``ceil(B / 100)`` (the top 1 %, at least
+    one) for ``B >= 20``; none below (too few batches to call one an outlier)."""
+    return -(-batches * TRIM_PERCENT // 100) if batches >= 20 else 0
+
+
+def trimmed_trace(deviation: np.ndarray) -> float:
+    """The trace of the covariance without the ``trim_count(B)`` batches of largest squared
+    deviation ``||g_b - mean g||^2`` (each baseline's own; the mean stays that of all B)."""
+    kept = np.sort(deviation)[: deviation.shape[0] - trim_count(deviation.shape[0])]
+    return float(np.mean(kept))
+
+
+def summarize(
+    out: dict[str, np.ndarray],
+    names: list[str],
+    checkpoint: int,
+    shape: tuple[int, int] | None = None,
+) -> dict[str, Any]:
     """The statistics of one checkpoint of one measured set, batches of every seed pooled
-    (paired by batch); baselines measured as NaN (multi on fresh inputs) are left out."""
+    (paired by batch); baselines measured as NaN (multi on fresh inputs) are left out.
+    ``shape`` is (n, k), the inputs and rollouts per input of a batch, for the shares of the
+    decomposition."""
     rng = np.random.default_rng(0)
     dev = out["deviation"][:, checkpoint].reshape(-1, len(names))  # [seeds * B, baselines]
     rows = {}
@@ -250,8 +329,23 @@ def summarize(out: dict[str, np.ndarray], names: list[str], checkpoint: int) -> 
             continue
         row = {
             "variance": float(np.mean(dev[:, j])),
+            "trimmed_variance": trimmed_trace(dev[:, j]),
+            "trimmed_batches": trim_count(dev.shape[0]),
             "median_deviation": float(np.median(dev[:, j])),
         }
+        if "between" in out and not np.all(np.isnan(out["between"][:, checkpoint][..., j])):
+            parts = np.stack(
+                [out[p][:, checkpoint].reshape(-1, len(names))[:, j] for p in PARTS], axis=-1
+            )
+            for i, part in enumerate(PARTS):
+                row[part] = float(np.mean(parts[:, i]))
+                row[f"{part}_interval"] = bootstrap_interval(
+                    lambda p, i=i: float(np.mean(p[:, i])), parts, rng
+                )
+            if shape is not None:  # E tr Cov(batch) = (between + within / k) / n
+                n, k = shape
+                between, within = row["between"] / n, row["within"] / (n * k)
+                row["between_share"] = between / (between + within)
         for stat in (
             "explained_variance",
             "input_explained_variance",
@@ -267,6 +361,9 @@ def summarize(out: dict[str, np.ndarray], names: list[str], checkpoint: int) -> 
             row["median_ratio_interval"] = bootstrap_interval(ratio, pair, rng)
             row["trace_ratio_to_state"] = trace(pair)
             row["trace_ratio_interval"] = bootstrap_interval(trace, pair, rng)
+            trimmed = lambda p: trimmed_trace(p[:, 0]) / max(trimmed_trace(p[:, 1]), 1e-30)
+            row["trimmed_trace_ratio_to_state"] = trimmed(pair)
+            row["trimmed_trace_ratio_interval"] = bootstrap_interval(trimmed, pair, rng)
         rows[name] = row
     spread = out["return_variance"][:, checkpoint].reshape(-1)
     return {
@@ -312,11 +409,14 @@ def appendix_a(horizon: int, gamma: float, episodes: int) -> dict:
 
 def print_table(env: str, summary: dict, iteration: int, header: str) -> None:
     print(f"{env}, {header}, after {iteration} iterations:")
+    rows = summary["baselines"]
+    trimmed = next(iter(rows.values()))["trimmed_batches"] if rows else 0
     print(
-        f"  {'':6} {'tr Cov':>10} {'median ratio':>13} {'95 % interval':>17} "
-        f"{'trace ratio':>12} {'EV':>6} {'input EV':>9} {'within EV':>10}"
+        f"  {'':14} {'tr Cov':>10} {'median ratio':>13} {'95 % interval':>17} "
+        f"{'trace ratio':>12} {'trimmed tr':>10} {'trim ratio':>11} "
+        f"{'EV':>6} {'input EV':>9} {'within EV':>10}"
     )
-    for name, r in summary["baselines"].items():
+    for name, r in rows.items():
         med = r.get("median_ratio_to_state")
         lo, hi = r.get("median_ratio_interval", (None, None))
         cells = [
@@ -324,6 +424,8 @@ def print_table(env: str, summary: dict, iteration: int, header: str) -> None:
             f"{med:12.1f}x" if med is not None else f"{'':13}",
             f"[{lo:6.1f}, {hi:6.1f}]" if lo is not None else f"{'':16}",
             f"{r['trace_ratio_to_state']:11.1f}x" if med is not None else f"{'':12}",
+            f"{r['trimmed_variance']:10.4g}",
+            f"{r['trimmed_trace_ratio_to_state']:10.1f}x" if med is not None else f"{'':11}",
         ]
         cells += [
             f"{r[s]:{w}.2f}" if s in r else f"{'':{w}}"
@@ -333,7 +435,23 @@ def print_table(env: str, summary: dict, iteration: int, header: str) -> None:
                 ("within_input_explained_variance", 10),
             )
         ]
-        print(f"  {name:6} " + " ".join(cells))
+        print(f"  {name:14} " + " ".join(cells))
+    print(f"  (trimmed: without each baseline's {trimmed} batch(es) of largest deviation)")
+    if any("between" in r for r in rows.values()):
+        print(
+            "  per-rollout gradient variance, mean over batches [bootstrap 95 %]: between inputs "
+            "tr Var E[g|z], within one input E tr Var(g|z), share of a batch's variance that is "
+            "between inputs"
+        )
+        for name, r in rows.items():
+            if "between" not in r:
+                continue
+            cells = [
+                f"{r[p]:10.4g} [{r[f'{p}_interval'][0]:.3g}, {r[f'{p}_interval'][1]:.3g}]"
+                for p in PARTS
+            ]
+            share = f"{r['between_share']:6.2f}" if "between_share" in r else ""
+            print(f"  {name:14} between {cells[0]:30} within {cells[1]:30} share {share}")
     p = summary["return_variance_percentiles"]
     print(
         f"  per-batch return variance: median {p[50]:.3g}, 5-95 % [{p[5]:.3g}, {p[95]:.3g}], "
@@ -400,9 +518,12 @@ def main(argv: list[str] | None = None) -> dict:
         )
         seconds = time.perf_counter() - t0
         every = args.fit_iterations // args.checkpoints
+        shape = (args.num_inputs, args.rollouts_per_input)
         iterations = [every * (c + 1) for c in range(args.checkpoints)]
         summaries = {
-            where: [summarize(out[where], args.baselines, c) for c in range(args.checkpoints)]
+            where: [
+                summarize(out[where], args.baselines, c, shape) for c in range(args.checkpoints)
+            ]
             for where in ("pool", "fresh")
         }
         policy = f"policy training with {args.driver}" if args.train else "frozen policy"

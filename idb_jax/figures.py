@@ -206,36 +206,46 @@ def explained_variance_curves(
 def pg_variance_curves(details: Mapping[str, Mapping], path: str | Path) -> Path:
     """Policy-gradient variance along the checkpoints of ``benchmarks/pg_variance.py``
     (figure 2b, left): per env a row for each measured set (inputs from the pool, fresh
-    inputs), the trace of the covariance on a log scale next to the median per-batch ratio
-    to ``state`` with its bootstrap 95 % interval."""
+    inputs), the trace of the covariance on a log scale (dashed: the trimmed trace, without the
+    top 1 % of batches) next to the median per-batch ratio to ``state`` and the ratio of the
+    trimmed traces, each with its bootstrap 95 % interval."""
     rows = [(env, where) for env, d in details.items() for where in d["checkpoints"]]
-    fig, axes = plt.subplots(len(rows), 2, figsize=(9.6, 3.0 * len(rows)), squeeze=False)
-    for (env, where), (left, right) in zip(rows, axes, strict=True):
+    fig, axes = plt.subplots(len(rows), 3, figsize=(13.6, 3.0 * len(rows)), squeeze=False)
+    for (env, where), (left, middle, right) in zip(rows, axes, strict=True):
         d = details[env]
         x = np.asarray(d["iterations"])
         summaries = d["checkpoints"][where]
         names = list(summaries[-1]["baselines"])
         for name in names:
             color = COLORS.get(name, "0.4")
-            trace = [s["baselines"][name]["variance"] for s in summaries]
-            left.plot(x, trace, marker="o", ms=3, color=color, label=name)
-            if name == "state" or "median_ratio_to_state" not in summaries[-1]["baselines"][name]:
+            rows_ = [s["baselines"][name] for s in summaries]
+            left.plot(x, [r["variance"] for r in rows_], marker="o", ms=3, color=color, label=name)
+            if "trimmed_variance" in rows_[-1]:
+                trimmed = [r["trimmed_variance"] for r in rows_]
+                left.plot(x, trimmed, ls="--", lw=0.9, color=color)
+            if name == "state" or "median_ratio_to_state" not in rows_[-1]:
                 continue
-            ratio = np.array([s["baselines"][name]["median_ratio_to_state"] for s in summaries])
-            band = np.array([s["baselines"][name]["median_ratio_interval"] for s in summaries])
-            right.plot(x, ratio, marker="o", ms=3, color=color, label=name)
-            right.fill_between(x, band[:, 0], band[:, 1], color=color, alpha=0.15, lw=0)
+            for ax, stat in ((middle, "median_ratio"), (right, "trimmed_trace_ratio")):
+                if f"{stat}_to_state" not in rows_[-1]:
+                    continue
+                ratio = np.array([r[f"{stat}_to_state"] for r in rows_])
+                band = np.array([r[f"{stat}_interval"] for r in rows_])
+                ax.plot(x, ratio, marker="o", ms=3, color=color, label=name)
+                ax.fill_between(x, band[:, 0], band[:, 1], color=color, alpha=0.15, lw=0)
         mode = f"training with {d['driver']}" if d.get("train") else "frozen policy"
         left.set_title(f"{env}, {where} inputs, {mode}", fontsize=9)
-        left.set_ylabel("tr Cov(policy gradient)")
+        left.set_ylabel("tr Cov(policy gradient)\n(dashed: top 1 % of batches dropped)")
         left.set_yscale("log")
-        right.set_ylabel("median per-batch ratio to state")
-        right.set_yscale("log")
-        right.axhline(1.0, color="0.5", lw=0.8)
-        for ax in (left, right):
+        middle.set_ylabel("median per-batch ratio to state")
+        right.set_ylabel("trimmed-trace ratio to state")
+        for ax in (middle, right):
+            ax.set_yscale("log")
+            ax.axhline(1.0, color="0.5", lw=0.8)
+        for ax in (left, middle, right):
             ax.set_xlabel("iteration")
             ax.grid(alpha=0.3)
-        left.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
+        handles, labels = left.get_legend_handles_labels()
+        right.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     return _save(fig, path)
 
