@@ -126,7 +126,8 @@ def test_the_trimmed_trace_drops_each_baselines_own_heaviest_batches():
 def test_the_decomposition_recovers_between_and_within_variances():
     """A nested Gaussian: per-input means mu_i ~ N(0, sigma_b^2 I_P) and rollouts
     g_ij = mu_i + N(0, sigma_w^2 I_P); the traces are P sigma_b^2 and P sigma_w^2. Means over
-    20,000 batches of 4 inputs are within 5 % (4 standard errors or more) for k = 2, 4, 8."""
+    20,000 batches of 4 inputs are within 5 % for k = 2, 4, 8 (about 4 standard errors at k = 2,
+    more at 4 and 8)."""
     rng = np.random.default_rng(0)
     p, n, batches, sigma_b, sigma_w = 3, 4, 20_000, 0.7, 1.5
     for k in (2, 4, 8):
