@@ -32,15 +32,14 @@ if not __package__:  # run by path: the repository root on sys.path
 import envs.heuristics
 from envs.abr.sessions import SESSION_COLUMNS, session_stats
 from idb_jax import Trainer
-from idb_jax.evaluate import test_trajectories
 from idb_jax.plot import restore_members
 from idb_jax.runs import load_run
 
 
 def heuristic_sessions(trainer: Trainer, heuristic, test_inputs) -> dict[str, np.ndarray]:
     """``session_stats`` of one rollout per test input, as the test rollouts of training
-    (``idb_jax.evaluate.test_trajectories``: the same keys for every policy)."""
-    run = jax.jit(lambda z: test_trajectories(trainer, trainer.heuristic_policy(heuristic), z))
+    (``Trainer.test_trajectories``: the same keys for every policy)."""
+    run = jax.jit(lambda z: trainer.test_trajectories(trainer.heuristic_policy(heuristic), z))
     traj = run(test_inputs)
     return session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)
 
@@ -51,7 +50,7 @@ def member_sessions(trainer: Trainer, params, mode: str, test_inputs) -> list[di
 
     def rollouts(policy_params, obs_stats, z):
         policy = trainer.policy(policy_params, obs_stats, mode)
-        return test_trajectories(trainer, policy, z)
+        return trainer.test_trajectories(policy, z)
 
     traj = jax.jit(jax.vmap(rollouts, in_axes=(0, 0, None)))(*params, test_inputs)
     stats = session_stats(trainer.env_params, traj.action, traj.reward, traj.mask)

@@ -86,12 +86,13 @@ from idb_jax.baselines import make_baseline
 from idb_jax.baselines.base import (
     explained_variance,
     input_explained_variance,
-    masked_mean,
     within_input_explained_variance,
 )
+from idb_jax.keys import train_key
+from idb_jax.ops import masked_mean
 from idb_jax.returns import discounted_returns
 from idb_jax.rollout import rollout
-from idb_jax.trainer import TrainState, train_key
+from idb_jax.trainer import TrainState
 
 BASELINES = ("none", *config.BASELINES)
 MEASURE_STREAM = 7  # measured batches: fold_in(key(seed), MEASURE_STREAM), apart from training

@@ -1,13 +1,11 @@
-"""Test reward on unseen input sequences, for a learned policy and every heuristic.
+"""Test reward on unseen input sequences, for a learned policy and every heuristic: the host API.
 
 The test inputs come from ``cfg.test_seed`` through a stream that training never draws from
 (``test_key``, ``idb_jax.keys``), or from the environment's held-out set where it has one;
-each test input is rolled out once, with the same keys for every policy, so the scores are
-paired.
+each test input is rolled out once (``Trainer.test_trajectories``, which calls
+``idb_jax.rollout.rollout_test_inputs``), with the same keys for every policy, so the scores
+are paired.
 
-- ``test_trajectories(trainer, policy, test_inputs)``: one rollout per test input;
-- ``policy_test_returns(trainer, policy, test_inputs)``: one rollout policy's return on each
-  test input (inside the training chunk too, through ``Trainer.test_returns``);
 - ``heuristic_test_returns(trainer, test_inputs)``: every heuristic's, ``{name: returns}``;
 - ``evaluate(cfg, params)``: a trained policy's and the heuristics' scores, a ``Scores`` table;
   ``check_params(trainer, params)``, which it calls first, refuses parameters of another
@@ -24,28 +22,10 @@ import numpy as np
 
 from envs import heuristics as env_heuristics
 from idb_jax.config import TrainConfig
-from idb_jax.keys import test_key
 from idb_jax.normalization import Identity, RunningStats
 from idb_jax.ops import first_nonfinite
-from idb_jax.rollout import RolloutPolicy, Trajectory, episode_returns, rollout_batch
+from idb_jax.rollout import episode_returns
 from idb_jax.trainer import Trainer
-
-
-def test_trajectories(trainer: Trainer, policy: RolloutPolicy, test_inputs: Any) -> Trajectory:
-    """One rollout of ``policy`` per test input, ``Trajectory [num_test_inputs, T]``; the
-    rollouts' keys come from the test stream, the same for every policy."""
-    num = jax.tree.leaves(test_inputs)[0].shape[0]
-    keys = jax.random.split(jax.random.fold_in(test_key(trainer.cfg.test_seed), 1), num)
-    return rollout_batch(
-        trainer.env, trainer.env_params, policy, test_inputs, keys, None, trainer.cfg.unroll,
-        trainer.early_exit,
-    )  # fmt: skip
-
-
-def policy_test_returns(trainer: Trainer, policy: RolloutPolicy, test_inputs: Any) -> jax.Array:
-    """Undiscounted return of one rollout of ``policy`` per test input, ``[num_test_inputs]``
-    (``test_trajectories``' episodes)."""
-    return episode_returns(test_trajectories(trainer, policy, test_inputs))
 
 
 def selected_heuristics(cfg: TrainConfig) -> dict[str, env_heuristics.HeuristicPolicy]:
@@ -63,12 +43,11 @@ def heuristic_test_returns(trainer: Trainer, test_inputs: Any) -> dict[str, np.n
     its config's ``heuristics`` selects (all, the deployable ones: no oracle, or none)."""
     out = {}
     for name, h in selected_heuristics(trainer.cfg).items():
-        policy = lambda z, h=h: policy_test_returns(trainer, trainer.heuristic_policy(h), z)
+        policy = lambda z, h=h: episode_returns(
+            trainer.test_trajectories(trainer.heuristic_policy(h), z)
+        )
         out[name] = np.asarray(jax.jit(policy)(test_inputs))
     return out
-
-
-evaluate_heuristics = heuristic_test_returns  # its name before
 
 
 def gap(mean: float, reference: float | None) -> str:
@@ -226,7 +205,9 @@ def evaluate(
             )
     test_inputs = trainer.test_inputs()
     run = jax.jit(
-        lambda p, s, z: policy_test_returns(trainer, trainer.policy(p, s, cfg.eval_mode), z)
+        lambda p, s, z: episode_returns(
+            trainer.test_trajectories(trainer.policy(p, s, cfg.eval_mode), z)
+        )
     )
     scores = {"policy": np.asarray(run(policy_params, obs_stats, test_inputs))}
     if heuristics:
@@ -253,12 +234,8 @@ __all__ = [
     "Scores",
     "check_params",
     "evaluate",
-    "evaluate_heuristics",
     "expected_params",
     "gap",
     "selected_heuristics",
     "heuristic_test_returns",
-    "policy_test_returns",
-    "test_key",
-    "test_trajectories",
 ]

@@ -3,7 +3,7 @@ heuristics as horizontal lines, the ``load_balance_2`` policy heatmap (figure 2c
 policy-gradient variance of each baseline, and an ``abr`` session timeline.
 
 Functions of arrays that write one image each; ``idb_jax.plot`` (``python -m idb_jax.plot
-RUN``) reads run folders and calls them. (``idb_jax.plots`` is this module's old name.)"""
+RUN``) reads run folders and calls them."""
 
 from __future__ import annotations
 

@@ -24,6 +24,12 @@ def test_key(test_seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.key(test_seed), TEST_STREAM)
 
 
+def test_rollout_key(test_seed: int) -> jax.Array:
+    """The key of the test rollouts (``idb_jax.rollout.rollout_test_inputs``), the same for
+    every policy tested; the test inputs are drawn from ``test_key`` itself."""
+    return jax.random.fold_in(test_key(test_seed), 1)
+
+
 def seed_keys(cfg: Any) -> jax.Array:
     """``[num_seeds]`` training keys of ``cfg.seed, cfg.seed + 1, ...``."""
     return jnp.stack([train_key(cfg.seed + i) for i in range(cfg.num_seeds)])

@@ -195,6 +195,27 @@ def _rollouts(
     return _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, every)
 
 
+def rollout_test_inputs(
+    env: Any,
+    env_params: Any,
+    policy: RolloutPolicy,
+    test_inputs: Any,
+    key: jax.Array,
+    unroll: int = 1,
+    early_exit: bool = False,
+) -> Trajectory:
+    """One rollout of ``policy`` per test input (leading axis ``B``), ``Trajectory [B, T]``.
+
+    The rollouts' keys are split from ``key`` alone, so every policy tested with the same key
+    meets the same randomness on the same inputs: the scores are paired.
+    """
+    num = jax.tree.leaves(test_inputs)[0].shape[0]
+    keys = jax.random.split(key, num)
+    return rollout_batch(
+        env, env_params, policy, test_inputs, keys, unroll=unroll, early_exit=early_exit
+    )
+
+
 def episode_returns(traj: Trajectory) -> jax.Array:
     """Undiscounted return of each episode, ``[...]``."""
     return jnp.sum(traj.reward * traj.mask, axis=-1)

@@ -5,10 +5,10 @@ from the input pool of the multi-value baseline), roll each out ``k`` times with
 policy (vmapped), compute discounted returns, the baseline and the advantages, update the
 policy (the algorithm) and the baseline, and merge the new observations into the running
 normalization. ``lax.scan`` runs ``eval_every`` iterations per call and then tests the policy
-on the test inputs (``idb_jax.evaluate``), so the host only wakes up between chunks (for
-progress and logging) and the chunk compiles once for the whole run. Many seeds are one
-program: the chunk is vmapped over a leading seed axis of the train state. The host loop
-around the chunks is ``idb_jax.loop.train``; sweeps are ``idb_jax.sweep``.
+on the test inputs (``idb_jax.rollout.rollout_test_inputs``), so the host only wakes up
+between chunks (for progress and logging) and the chunk compiles once for the whole run. Many
+seeds are one program: the chunk is vmapped over a leading seed axis of the train state. The
+host loop around the chunks is ``idb_jax.loop.train``; sweeps are ``idb_jax.sweep``.
 """
 
 from __future__ import annotations
@@ -29,14 +29,20 @@ from idb_jax.baselines.base import (
     within_input_explained_variance,
 )
 from idb_jax.config import TrainConfig
-from idb_jax.keys import TEST_STREAM, TRAIN_STREAM, seed_keys, test_key, train_key
+from idb_jax.keys import test_key, test_rollout_key
 from idb_jax.networks import make_policy_network
 from idb_jax.normalization import Identity, RunningStats
 from idb_jax.ops import masked_mean, normalize
 from idb_jax.returns import discounted_returns, gae
-from idb_jax.rollout import RolloutPolicy, Trajectory, episode_returns, rollout_inputs
+from idb_jax.rollout import (
+    RolloutPolicy,
+    Trajectory,
+    episode_returns,
+    rollout_inputs,
+    rollout_test_inputs,
+)
 from idb_jax.sharding import Plan
-from idb_jax.sweep import SWEEPABLE, Sweep, check_sweep, make_sweep, with_values
+from idb_jax.sweep import with_values
 
 
 @struct.dataclass
@@ -254,19 +260,30 @@ class Trainer:
             metrics["policy_stalled"] = (algo_metrics["grad_norm"] == 0).astype(jnp.float32)
         return new_state, metrics
 
-    # --- testing (idb_jax.evaluate) -----------------------------------------------------------
+    # --- testing ------------------------------------------------------------------------------
     def test_inputs(self) -> Any:
         """The ``num_test_inputs`` test input sequences (the test stream of ``test_seed``)."""
         return self.env.test_inputs(
             test_key(self.cfg.test_seed), self.env_params, self.cfg.num_test_inputs
         )
 
+    def test_trajectories(self, policy: RolloutPolicy, test_inputs: Any) -> Trajectory:
+        """One rollout of ``policy`` per test input, ``Trajectory [num_test_inputs, T]``, with
+        the keys of the test stream: the same for every policy, so the scores are paired."""
+        return rollout_test_inputs(
+            self.env,
+            self.env_params,
+            policy,
+            test_inputs,
+            test_rollout_key(self.cfg.test_seed),
+            unroll=self.cfg.unroll,
+            early_exit=self.early_exit,
+        )
+
     def test_returns(self, state: TrainState, test_inputs: Any) -> jax.Array:
         """The learned policy's (in ``eval_mode``) test return on each test input."""
-        from idb_jax.evaluate import policy_test_returns  # it imports this module
-
         policy = self.policy(state.policy_params, state.obs_stats, self.cfg.eval_mode)
-        return policy_test_returns(self, policy, test_inputs)
+        return episode_returns(self.test_trajectories(policy, test_inputs))
 
     # --- chunks of iterations -----------------------------------------------------------------
     def chunk(
@@ -323,45 +340,10 @@ def finite_parts(state: TrainState) -> dict[str, jax.Array]:
     return {name: finite(getattr(state, name)) for name in STATE_PARTS}
 
 
-# TEST_STREAM, TRAIN_STREAM, seed_keys (idb_jax.keys) and SWEEPABLE, Sweep, check_sweep,
-# make_sweep (idb_jax.sweep) are imported above only to be importable from here, as before.
-# Names that moved to idb_jax.loop and idb_jax.evaluate (which import this module) resolve
-# here on first use, so ``from idb_jax.trainer import train`` and the like keep working.
-_MOVED = {
-    "train": "idb_jax.loop",
-    "TrainResult": "idb_jax.loop",
-    "History": "idb_jax.loop",
-    "StallTracker": "idb_jax.loop",
-    "TrainingDiverged": "idb_jax.loop",
-    "PolicyStalledWarning": "idb_jax.loop",
-    "STALL_ITERATIONS": "idb_jax.loop",
-    "COLLAPSED_ENTROPY": "idb_jax.loop",
-    "evaluate_heuristics": "idb_jax.evaluate",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _MOVED:
-        import importlib
-
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 __all__ = [
-    "SWEEPABLE",
     "STATE_PARTS",
-    "TEST_STREAM",
-    "TRAIN_STREAM",
-    "Sweep",
     "TrainState",
     "Trainer",
-    "check_sweep",
     "check_trainable",
     "finite_parts",
-    "make_sweep",
-    "seed_keys",
-    "test_key",
-    "train_key",
-    *_MOVED,
 ]

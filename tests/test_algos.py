@@ -10,8 +10,8 @@ from idb_jax import train
 from idb_jax.algos import REGISTRY, PolicyBatch
 from idb_jax.algos.ppo import minibatches
 from idb_jax.algos.trpo import TRPO, conjugate_gradient
-from idb_jax.baselines.base import masked_mean
 from idb_jax.networks import Categorical, CategoricalPolicy, DiagonalGaussian, GaussianPolicy
+from idb_jax.ops import masked_mean
 from tests.conftest import tiny_config
 
 SHAPE = (2, 4, 8)  # [n inputs, k rollouts, T steps]

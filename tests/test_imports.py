@@ -138,16 +138,7 @@ def test_idb_jax_never_imports_its_scripts():
             continue
         for name in names:
             top = name.split(".")[0]
-            figures = name in ("idb_jax.figures", "idb_jax.plot", "idb_jax.plots")
-            if top in ("benchmarks", "train", "tests") or (
-                figures and module not in ("idb_jax.plot", "idb_jax.plots")
-            ):
+            figures = name in ("idb_jax.figures", "idb_jax.plot")
+            if top in ("benchmarks", "train", "tests") or (figures and module != "idb_jax.plot"):
                 bad.setdefault(module, []).append(name)
     assert bad == {}
-
-
-def test_the_old_plots_module_is_the_figures_module():
-    import idb_jax.figures
-    import idb_jax.plots
-
-    assert idb_jax.plots is idb_jax.figures

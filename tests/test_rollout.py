@@ -14,7 +14,13 @@ import pytest
 from flax import struct
 
 from envs.base import InputDrivenEnv, where_done
-from idb_jax.rollout import rollout, rollout_batch, rollout_inputs
+from idb_jax.rollout import (
+    episode_returns,
+    rollout,
+    rollout_batch,
+    rollout_inputs,
+    rollout_test_inputs,
+)
 
 T = 12
 
@@ -147,6 +153,22 @@ def test_early_exit_of_one_episode_stops_at_its_end(toy):
     )
     np.testing.assert_array_equal(np.asarray(traj.mask), [1.0] * 4 + [0.0] * (T - 4))
     np.testing.assert_array_equal(np.asarray(traj.obs)[4:], 0.0)
+
+
+def test_test_rollouts_need_only_the_env_the_policy_and_a_key(toy):
+    """One rollout per test input, its key split from the one given: two policies tested with
+    the same key meet the same keys (paired scores), and so does the same policy twice."""
+    env, inputs, _ = toy
+    key = jax.random.key(4)
+    run = jax.jit(lambda z: rollout_test_inputs(env, None, random_policy, z, key))
+    traj = run(inputs)
+    expected = rollout_batch(env, None, random_policy, inputs, jax.random.split(key, 5))
+    assert traj.mask.shape == (5, T)
+    for a, b in zip(jax.tree.leaves(traj), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    early = rollout_test_inputs(env, None, random_policy, inputs, key, early_exit=True)
+    np.testing.assert_array_equal(np.asarray(early.mask), np.asarray(traj.mask))
+    np.testing.assert_allclose(episode_returns(early), episode_returns(traj), rtol=1e-6)
 
 
 def test_trainer_rollouts_and_tests_are_the_same_with_and_without_early_exit():
