@@ -29,6 +29,8 @@ import pytest
 import envs
 from envs import abr, heuristics
 from envs.abr import Inputs
+from envs.abr.clock import elapsed, make_link
+from envs.abr.heuristics import bitrate_plans
 from tests.conftest import no_compilation
 from tests.reference import abr as ref
 
@@ -264,7 +266,7 @@ def test_far_into_a_long_fast_trace_float32():
     time_s = 51.0 * np.arange(256)[:, None] + np.array([0.0, 1.0])
     bw = np.tile([20.0, 0.02], 256)
     inputs = Inputs.from_trace(time_s.ravel(), bw, start=0.9 * 51.0 * 256)
-    link = abr._make_link(inputs, PARAMS)
+    link = make_link(inputs, PARAMS.packet_payload_portion)
     seg_bytes = np.asarray(link.rate, np.float64) * np.diff(np.asarray(link.seg_start, np.float64))
     cum = np.asarray(link.cum_bytes)
     total = cum.real.astype(np.float64) + cum.imag
@@ -340,7 +342,7 @@ def test_synthetic_inputs():
     one = jax.tree.map(lambda x: x[0], z)
     ENV.validate_inputs(one, params)
     traces = abr.load_trace_dir(abr.NORWAY_TRACE_DIR)
-    windows = np.concatenate([abr._window_means(*traces[n], 1.0) for n in PARAMS.train_names])
+    windows = np.concatenate([abr.window_means(*traces[n], 1.0) for n in PARAMS.train_names])
     bw = np.asarray(z.bandwidth_mbps)
     assert bw.mean() == pytest.approx(windows.mean(), rel=0.15)
     log_bw = np.log(bw)
@@ -521,7 +523,7 @@ def test_mpc_brute_force(name, buffer_s, chunk, throughputs, last):
     assert float(prediction) == pytest.approx(expected_prediction, rel=1e-5)
     expected = ref.mpc_plan_values(sim, float(prediction))
     steps = len(next(iter(expected)))
-    plans = abr._plans(6, abr.MPC_HORIZON)
+    plans = bitrate_plans(6, abr.MPC_HORIZON)
     np.testing.assert_allclose(
         np.asarray(values), [expected[tuple(p[:steps])] for p in plans], rtol=1e-5, atol=1e-4
     )
@@ -735,7 +737,7 @@ def test_oracle_plan_values_match_reference(seed):
     expected = ref.oracle_plan_values(sim)
     steps = len(next(iter(expected)))
     assert steps == min(5, N - stop)
-    plans = abr._plans(6, abr.MPC_HORIZON)
+    plans = bitrate_plans(6, abr.MPC_HORIZON)
     want = np.array([expected[tuple(p[:steps])] for p in plans])
     np.testing.assert_allclose(values, want, rtol=1e-4, atol=5e-3)
     assert want.max() - want.min() > 1.0  # the plans do differ
@@ -767,9 +769,7 @@ def test_oracle_mpc_sees_the_outage_coming():
 
 
 def _elapsed_s(state):
-    from envs.abr.clock import _elapsed
-
-    return _elapsed(state.link, state.start, state.position)
+    return elapsed(state.link, state.start, state.position)
 
 
 def test_the_oracle_is_labelled_and_never_the_best_heuristic():

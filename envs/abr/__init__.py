@@ -56,7 +56,6 @@ O(log trace length): ``clock.py``.
 """
 
 from envs.abr.clock import Link, TracePosition
-from envs.abr.clock import _make_link as _make_link  # used by tests
 from envs.abr.env import (
     ABR,
     BITRATES_KBPS,
@@ -89,7 +88,6 @@ from envs.abr.heuristics import (
     robust_mpc,
     robust_mpc_throughput,
 )
-from envs.abr.heuristics import _plans as _plans  # used by tests
 from envs.abr.synthetic import (
     Randomization,
     SyntheticModel,
@@ -97,7 +95,6 @@ from envs.abr.synthetic import (
     sample_randomized,
     sample_synthetic,
 )
-from envs.abr.synthetic import _window_means as _window_means  # used by tests
 from envs.abr.traces import (
     DATA_DIR,
     MAX_TRACE_LEN,

@@ -3,13 +3,13 @@
 The trace clock is a ``TracePosition``: a sample index, the seconds already spent in that sample
 and a count of whole periods. At reset, once per input sequence, the env sums the payload bytes
 over one period (``Link.cum_bytes``: the running total before each sample, beside the sample
-start times; ``_make_link``). A download of ``b`` bytes (``_download``) ends where the running
+start times; ``make_link``). A download of ``b`` bytes (``download``) ends where the running
 total reaches the bytes delivered from the period's start to the current position plus ``b``:
 whole periods are counted off arithmetically, a binary search over the running total finds the
 sample in which the rest completes (necessarily one of positive rate: outages are stepped
 over), and the time into that sample is what is left over its rate. Idle time (the RTT, the
 wait while the buffer is full) is placed the same way by a search over the sample starts
-(``_idle``, ``_place``); a chunk's wait and the next request's RTT are one stretch of idle time.
+(``idle``, ``_place``); a chunk's wait and the next request's RTT are one stretch of idle time.
 A step thus costs two O(log trace length) searches, however slow the link and however many
 times the trace wraps.
 
@@ -24,16 +24,11 @@ trace and actions agrees to ~1e-4 s, ~1e-3 s where a jump in bandwidth amplifies
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.abr.traces import _BYTES_PER_MBIT, Inputs
-
-if TYPE_CHECKING:
-    from envs.abr.env import ABRParams
+from envs.abr.traces import BYTES_PER_MBIT, Inputs
 
 _BLOCK = 32  # entries per block of the two-stage search over a trace's samples (``_search``)
 
@@ -127,15 +122,14 @@ def _search(table: jax.Array, coarse: jax.Array, size: int, accept) -> jax.Array
     return block + _last_index(inside, _BLOCK)
 
 
-def _make_link(inputs: Inputs, params: ABRParams) -> Link:
+def make_link(inputs: Inputs, payload_portion: jax.Array) -> Link:
+    """The ``Link`` of a trace whose payload is ``payload_portion`` of its bandwidth."""
     n = inputs.time_s.shape[-1]
     real = jnp.arange(n) < inputs.length
     relative = inputs.time_s - inputs.time_s[0]
     period = relative[inputs.length - 1] + 1.0
     seg_start = jnp.append(jnp.where(real, relative, period), period)
-    rate = jnp.where(real, inputs.bandwidth_mbps, 0.0) * (
-        _BYTES_PER_MBIT * params.packet_payload_portion
-    )
+    rate = jnp.where(real, inputs.bandwidth_mbps, 0.0) * (BYTES_PER_MBIT * payload_portion)
     seg_bytes = jnp.append(0.0, rate * jnp.diff(seg_start))
     cum_hi, cum_lo = jax.lax.associative_scan(_add2, (seg_bytes, jnp.zeros_like(seg_bytes)))
     cum_bytes = jax.lax.complex(cum_hi, cum_lo)
@@ -171,13 +165,13 @@ def _place(link: Link, segment: jax.Array, seconds: jax.Array) -> TracePosition:
     return TracePosition(i, offset, periods)
 
 
-def _idle(link: Link, at: TracePosition, seconds: jax.Array) -> TracePosition:
+def idle(link: Link, at: TracePosition, seconds: jax.Array) -> TracePosition:
     """Let ``seconds`` of trace time pass."""
     new = _place(link, at.segment, at.offset_s + seconds)
     return new.replace(periods=at.periods + new.periods)
 
 
-def _elapsed(link: Link, start: TracePosition, end: TracePosition) -> jax.Array:
+def elapsed(link: Link, start: TracePosition, end: TracePosition) -> jax.Array:
     """Seconds of trace time from ``start`` to ``end``."""
     same_period = link.seg_start[end.segment] - link.seg_start[start.segment]
     return ((end.periods - start.periods) * link.period_s + same_period) + (
@@ -185,7 +179,7 @@ def _elapsed(link: Link, start: TracePosition, end: TracePosition) -> jax.Array:
     )
 
 
-def _download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePosition, jax.Array]:
+def download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePosition, jax.Array]:
     """Download ``nbytes`` from ``at``; returns where it ends and the seconds it took.
 
     The download ends when the link has delivered ``target = (bytes from the start of at's
@@ -220,10 +214,10 @@ def _download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePo
     end = TracePosition(
         segment, jnp.clip(offset, 0.0, duration), at.periods + whole.astype(jnp.int32)
     )
-    return end, _elapsed(link, at, end)
+    return end, elapsed(link, at, end)
 
 
-def _start_position(inputs: Inputs, link: Link) -> TracePosition:
+def start_position(inputs: Inputs, link: Link) -> TracePosition:
     start = jnp.mod(inputs.start_s, link.period_s)
     start = jnp.where(start >= link.period_s, 0.0, start)
     return _place(link, jnp.int32(0), start).replace(periods=jnp.int32(0))

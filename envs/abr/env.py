@@ -42,15 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.abr.clock import (
-    Link,
-    TracePosition,
-    _download,
-    _elapsed,
-    _idle,
-    _make_link,
-    _start_position,
-)
+from envs.abr import clock
+from envs.abr.clock import Link, TracePosition
 from envs.abr.synthetic import (
     Randomization,
     SyntheticModel,
@@ -59,17 +52,17 @@ from envs.abr.synthetic import (
     sample_randomized,
 )
 from envs.abr.traces import (
-    _BYTES_PER_MBIT,
+    BYTES_PER_MBIT,
     MAX_TRACE_LEN,
     NORWAY_TRACE_DIR,
     Inputs,
     TraceFolder,
-    _as_inputs,
-    _check_trace,
-    _load_trace_banks,
-    _sample_from_bank,
+    as_inputs,
+    check_trace,
     hold_last_sample,
     load_chunk_bytes,
+    load_trace_banks,
+    sample_from_bank,
     trace_folder,
 )
 from envs.base import InputDrivenEnv, where_done
@@ -160,7 +153,7 @@ def _trace_sets(
     """Load, split, pad and fit once per (folders, weights, length, states, last sample):
     numpy arrays and names. A folder is keyed by its path and the fingerprint of its files, so
     one edited since is read again."""
-    sets, loaded = _load_trace_banks(
+    sets, loaded = load_trace_banks(
         folder.path,
         max_len,
         None if test is None else test.path,
@@ -226,7 +219,7 @@ before ``test_sessions`` existed."""
 
 
 class Transition(NamedTuple):
-    """What downloading one chunk does (``_transition``)."""
+    """What downloading one chunk does (``transition``)."""
 
     position: TracePosition  # the trace clock where the download ended
     sleep_s: jax.Array  # the wait before the next request (the buffer above the cap)
@@ -237,7 +230,7 @@ class Transition(NamedTuple):
     reward: jax.Array
 
 
-def _transition(
+def transition(
     link: Link,
     params: ABRParams,
     position: TracePosition,
@@ -251,30 +244,30 @@ def _transition(
     clock at the end of the last download, the wait still due (``idle_s``), the buffer, the
     chunk index and the last bitrate. ``ABR.step`` steps through it, and so does the oracle MPC
     (``heuristics.py``, which plans with the true future of the trace), in its two halves."""
-    request = _request(link, params, position, idle_s)
-    return _deliver(link, params, request, buffer_s, chunk, last_bitrate, bitrate)
+    start = request_start(link, params, position, idle_s)
+    return deliver(link, params, start, buffer_s, chunk, last_bitrate, bitrate)
 
 
-def _request(
+def request_start(
     link: Link, params: ABRParams, position: TracePosition, idle_s: jax.Array
 ) -> TracePosition:
     """Where the chunk's payload starts to flow: the last step's wait and this request's RTT
     are one stretch of idle trace time. It does not depend on the bitrate."""
-    return _idle(link, position, idle_s + params.link_rtt_s)
+    return clock.idle(link, position, idle_s + params.link_rtt_s)
 
 
-def _deliver(
+def deliver(
     link: Link,
     params: ABRParams,
-    request: TracePosition,
+    start: TracePosition,
     buffer_s: jax.Array,
     chunk: jax.Array,
     last_bitrate: jax.Array,
     bitrate: jax.Array,
 ) -> Transition:
-    """The rest of ``_transition`` from where ``_request`` left the trace clock."""
+    """The rest of ``transition`` from where ``request_start`` left the trace clock."""
     nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
-    position, transfer = _download(link, request, nbytes)
+    position, transfer = clock.download(link, start, nbytes)
     download = params.link_rtt_s + transfer
     rebuffer = jnp.maximum(download - buffer_s, 0.0)
     buffer = jnp.maximum(buffer_s - download, 0.0) + params.chunk_duration_s
@@ -286,7 +279,7 @@ def _deliver(
     mbps = params.bitrates_mbps
     change = jnp.where(chunk > 0, jnp.abs(mbps[bitrate] - mbps[last_bitrate]), 0.0)
     reward = mbps[bitrate] - params.rebuffer_penalty * rebuffer - params.smoothness_penalty * change
-    throughput = nbytes / _BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
+    throughput = nbytes / BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
     return Transition(position, sleep, buffer - sleep, rebuffer, download, throughput, reward)
 
 
@@ -433,8 +426,8 @@ class ABR(InputDrivenEnv):
             packet_payload_portion=f32(packet_payload_portion),
             rebuffer_penalty=f32(rebuffer_penalty),
             smoothness_penalty=f32(smoothness_penalty),
-            train_traces=_as_inputs(sets["train"]),
-            test_traces=_as_inputs(sets["test"]),
+            train_traces=as_inputs(sets["train"]),
+            test_traces=as_inputs(sets["test"]),
             synthetic=SyntheticModel(
                 **{k: jnp.asarray(v, f32) for k, v in sets["synthetic"].items()}
             ),
@@ -467,12 +460,12 @@ class ABR(InputDrivenEnv):
         if params.input_source == "synthetic":
             return synthetic(key)
         if params.input_source == "test":
-            return _sample_from_bank(key, params.test_traces)
+            return sample_from_bank(key, params.test_traces)
         if not params.synthetic_fraction:
-            return _sample_from_bank(key, params.train_traces, params.train_log_probs)
+            return sample_from_bank(key, params.train_traces, params.train_log_probs)
         k_pick, k_synthetic, k_bank = jax.random.split(key, 3)
         pick = jax.random.uniform(k_pick) < params.synthetic_fraction
-        real = _sample_from_bank(k_bank, params.train_traces, params.train_log_probs)
+        real = sample_from_bank(k_bank, params.train_traces, params.train_log_probs)
         return jax.tree.map(lambda a, b: jnp.where(pick, a, b), synthetic(k_synthetic), real)
 
     def test_traces(self, params: ABRParams) -> Inputs:
@@ -488,7 +481,7 @@ class ABR(InputDrivenEnv):
         if params.test_sessions == "per_trace":
             return params.test_traces
         keys = jax.random.split(key, num)
-        return jax.vmap(_sample_from_bank, in_axes=(0, None))(keys, params.test_traces)
+        return jax.vmap(sample_from_bank, in_axes=(0, None))(keys, params.test_traces)
 
     def describe_test_set(self, params: ABRParams, num: int) -> str:
         """E.g. "one session from the start of each of the 88 traces of /data/fcc" or "100
@@ -520,7 +513,7 @@ class ABR(InputDrivenEnv):
             raise ValueError(
                 f"Inputs: length = {n} must be in [1, {time.shape[0]}] (time_s's size)"
             )
-        _check_trace(time[:n], bw[:n])
+        check_trace(time[:n], bw[:n])
         period = time[n - 1] - time[0] + 1.0
         if not (np.isfinite(start) and 0.0 <= start < period + 1e-3):
             raise ValueError(f"Inputs: start_s = {float(start)} must be in [0, period = {period})")
@@ -530,11 +523,11 @@ class ABR(InputDrivenEnv):
         self, key: jax.Array, params: ABRParams, inputs: Inputs
     ) -> tuple[jax.Array, ABRState]:
         chex.assert_rank([inputs.time_s, inputs.bandwidth_mbps], 1)
-        link = _make_link(inputs, params)
+        link = clock.make_link(inputs, params.packet_payload_portion)
         # float32 inputs (``from_trace``) run in float32; float64 ones, under jax.enable_x64,
         # in float64 (which the tests use to check the algorithm apart from rounding).
         dtype = link.seg_start.dtype
-        start = _start_position(inputs, link)
+        start = clock.start_position(inputs, link)
         state = ABRState(
             inputs=inputs,
             link=link,
@@ -555,7 +548,7 @@ class ABR(InputDrivenEnv):
     ) -> tuple[jax.Array, ABRState, jax.Array, jax.Array, dict[str, jax.Array]]:
         link, live, chunk = state.link, ~state.done, state.chunk
         bitrate = jnp.clip(jnp.asarray(action).astype(jnp.int32), 0, params.num_bitrates - 1)
-        t = _transition(
+        t = transition(
             link, params, state.position, state.idle_s, state.buffer_s, chunk,
             state.last_bitrate, bitrate,
         )  # fmt: skip
@@ -573,7 +566,7 @@ class ABR(InputDrivenEnv):
             done=chunk + 1 >= params.num_chunks,
         )
         new = where_done(state.done, state, new)
-        wall = _elapsed(link, state.start, t.position) + t.sleep_s
+        wall = clock.elapsed(link, state.start, t.position) + t.sleep_s
         zero_if_done = lambda x: jnp.where(live, x, jnp.zeros_like(x))
         info = {
             "chunk": chunk,
@@ -630,7 +623,7 @@ class ABR(InputDrivenEnv):
         a fixed, action-independent summary of the bandwidth each decision meets. Shape
         ``f32[num_chunks, 1]``.
         """
-        link = _make_link(inputs, params)
+        link = clock.make_link(inputs, params.packet_payload_portion)
         cum_bytes = jnp.real(link.cum_bytes)
         t = jnp.mod(inputs.start_s, link.period_s) + params.chunk_duration_s * jnp.arange(
             params.num_chunks + 1, dtype=jnp.float32
@@ -642,7 +635,7 @@ class ABR(InputDrivenEnv):
         delivered = (
             whole * cum_bytes[-1] + cum_bytes[i] + link.rate[i] * (within - link.seg_start[i])
         )
-        scale = _BYTES_PER_MBIT * params.packet_payload_portion * params.chunk_duration_s
+        scale = BYTES_PER_MBIT * params.packet_payload_portion * params.chunk_duration_s
         return (jnp.diff(delivered) / scale)[:, None]
 
     def reward_scale(self, params: ABRParams) -> float:

@@ -19,7 +19,7 @@ the env state (buffer, throughput history), as Pensieve's baselines read their s
 =================  =============================================================================
 
 The MPCs share ``mpc_plan_values``/``mpc_choice`` (a constant throughput over the horizon); the
-oracle steps every plan through ``envs.abr.env._transition``, the env's own step.
+oracle steps every plan through ``envs.abr.env.transition``, the env's own step.
 """
 
 from __future__ import annotations
@@ -31,8 +31,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.abr.env import MPC_WINDOW, THROUGHPUT_MEMORY, ABRParams, ABRState, _deliver, _request
-from envs.abr.traces import _BYTES_PER_MBIT
+from envs.abr.env import (
+    MPC_WINDOW,
+    THROUGHPUT_MEMORY,
+    ABRParams,
+    ABRState,
+    deliver,
+    request_start,
+)
+from envs.abr.traces import BYTES_PER_MBIT
 
 MPC_HORIZON = 5  # the MPCs plan this many chunks ahead
 
@@ -84,7 +91,7 @@ def rate_based(key, obs, state, params) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=4)
-def _plans(num_bitrates: int, horizon: int) -> np.ndarray:
+def bitrate_plans(num_bitrates: int, horizon: int) -> np.ndarray:
     """Every bitrate plan over the horizon, ``[num_bitrates ** horizon, horizon]``, in
     lexicographic order (``itertools.product``)."""
     return np.array(list(itertools.product(range(num_bitrates), repeat=horizon)), np.int32)
@@ -112,11 +119,11 @@ def robust_mpc_throughput(state: ABRState) -> jax.Array:
 
 
 def mpc_plan_values(state: ABRState, params: ABRParams, throughput_mbps: jax.Array) -> jax.Array:
-    """QoE of every plan of ``_plans`` over the next ``MPC_HORIZON`` chunks, at a constant
+    """QoE of every plan of ``bitrate_plans`` over the next ``MPC_HORIZON`` chunks, at a constant
     throughput, with the env's buffer model (rebuffering, the cap; no RTT or waiting, which a
     throughput measured over whole downloads already folds in). Chunks past the end of the
     video count nothing."""
-    plans = jnp.asarray(_plans(params.num_bitrates, MPC_HORIZON))
+    plans = jnp.asarray(bitrate_plans(params.num_bitrates, MPC_HORIZON))
     mbps = params.bitrates_mbps
     buffer = jnp.full(plans.shape[0], state.buffer_s)
     previous = jnp.full(plans.shape[0], mbps[state.last_bitrate])
@@ -126,7 +133,7 @@ def mpc_plan_values(state: ABRState, params: ABRParams, throughput_mbps: jax.Arr
         chunk = state.chunk + j
         bitrate = plans[:, j]
         nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
-        download = nbytes / _BYTES_PER_MBIT / throughput_mbps
+        download = nbytes / BYTES_PER_MBIT / throughput_mbps
         rebuffer = jnp.maximum(download - buffer, 0.0)
         change = jnp.where(has_previous, jnp.abs(mbps[bitrate] - previous), 0.0)
         reward = (
@@ -147,7 +154,7 @@ def mpc_choice(state: ABRState, params: ABRParams, throughput_mbps: jax.Array) -
     first in lexicographic order among equals, as Pensieve's loop takes it); the lowest bitrate
     before the first chunk, when there is no throughput to predict from."""
     values = mpc_plan_values(state, params, jnp.where(state.chunk > 0, throughput_mbps, 1.0))
-    best = jnp.asarray(_plans(params.num_bitrates, MPC_HORIZON))[jnp.argmax(values), 0]
+    best = jnp.asarray(bitrate_plans(params.num_bitrates, MPC_HORIZON))[jnp.argmax(values), 0]
     return jnp.where(state.chunk > 0, best, 0).astype(jnp.int32)
 
 
@@ -238,22 +245,23 @@ bola = make_bola()
 
 # --- the oracle ----------------------------------------------------------------------------------
 def oracle_plan_values(state: ABRState, params: ABRParams, horizon: int = MPC_HORIZON) -> jax.Array:
-    """The env's own QoE of every plan of ``_plans(num_bitrates, horizon)`` (lexicographic
+    """The env's own QoE of every plan of ``bitrate_plans(num_bitrates, horizon)`` (lexicographic
     order) over the next ``horizon`` chunks, each chunk downloaded through the env's step
-    (``envs.abr.env._transition``) on the true trace from where the episode is: RTT, payload
+    (``envs.abr.env.transition``) on the true trace from where the episode is: RTT, payload
     share, waits at the cap, outages, every rule of the env. Chunks past the end of the video
     count nothing.
 
     The plans form a tree of ``num_bitrates ** j`` prefixes at depth ``j``, each one step from
     its parent, so the ``6 + 36 + ... + 6 ** 5 = 9,330`` steps of the tree stand for the
     ``5 * 6 ** 5`` of the plans stepped one by one; depth ``j``'s node ``p * num_bitrates + b``
-    is its parent ``p`` followed by bitrate ``b``, so the leaves come out in ``_plans``' order.
-    A parent's request (its wait and the RTT, ``_request``) is placed once for its children.
+    is its parent ``p`` followed by bitrate ``b``, so the leaves come out in the order of
+    ``bitrate_plans``. A parent's request (its wait and the RTT, ``request_start``) is placed
+    once for its children.
     """
     link, nb = state.link, params.num_bitrates
-    request = jax.vmap(lambda pos, idle: _request(link, params, pos, idle))
-    deliver = jax.vmap(
-        lambda start, buffer, last, bitrate, chunk: _deliver(
+    request = jax.vmap(lambda pos, idle: request_start(link, params, pos, idle))
+    deliver_all = jax.vmap(
+        lambda start, buffer, last, bitrate, chunk: deliver(
             link, params, start, buffer, chunk, last, bitrate
         ),
         in_axes=(0, 0, 0, 0, None),
@@ -269,7 +277,7 @@ def oracle_plan_values(state: ABRState, params: ABRParams, horizon: int = MPC_HO
         )
         bitrate = jnp.tile(jnp.arange(nb, dtype=jnp.int32), nb**j)
         chunk = state.chunk + j
-        t = deliver(start, buffer, last, bitrate, chunk)
+        t = deliver_all(start, buffer, last, bitrate, chunk)
         value = value + jnp.where(chunk < params.num_chunks, t.reward, 0.0)
         position, idle, buffer, last = t.position, t.sleep_s, t.buffer_s, bitrate
     return value

@@ -40,9 +40,6 @@ class SyntheticModel:
     sample_s: jax.Array  # f32, the duration of one sample
 
 
-_window_means = window_means  # its name before it moved to traces.py
-
-
 def fit_synthetic(
     traces: list[tuple[np.ndarray, np.ndarray]], num_states: int = 8, sample_s: float = 1.0
 ) -> dict[str, np.ndarray]:
@@ -55,7 +52,7 @@ def fit_synthetic(
     samples.
     """
     series = [
-        np.log(np.maximum(_window_means(t, bw, sample_s), _MIN_SYNTHETIC_MBPS)) for t, bw in traces
+        np.log(np.maximum(window_means(t, bw, sample_s), _MIN_SYNTHETIC_MBPS)) for t, bw in traces
     ]
     pooled = np.concatenate(series)
     edges = np.quantile(pooled, np.linspace(0.0, 1.0, num_states + 1))

@@ -27,7 +27,7 @@ periods, ``clock.py``). A folder's traces are read again whenever its files chan
 (``trace_folder``: their fingerprint keys the cache of loaded folders).
 
 ``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
-uniformly or by the folders' weights, from a uniform offset; ``_sample_from_bank``), ``"test"``
+uniformly or by the folders' weights, from a uniform offset; ``sample_from_bank``), ``"test"``
 (the same from the test set) or ``"synthetic"`` (a fresh trace from a model fit to the training
 traces; ``envs.abr.synthetic``), for unlimited training inputs. ``ABR.test_traces(params)``
 gives the test set, ``ABR.test_inputs(key, params, num)`` the test sessions: ``num`` draws from
@@ -55,7 +55,7 @@ VIDEO_CHUNK_BYTES = DATA_DIR / "video" / "envivio_dash3_chunk_bytes.csv"
 MAX_TRACE_LEN = 512  # default padded length of a trace; the longest Norway trace has 267 samples
 TEST_EVERY = 5  # every fifth trace (in file-name order) is held out for testing
 
-_BYTES_PER_MBIT = 125_000.0
+BYTES_PER_MBIT = 125_000.0
 MIN_BANDWIDTH_MBPS = 1e-6  # 1 bit/s: the smallest positive sample (0 is an outage)
 # 100 bit: at the video's top bitrate a session then needs ~1e8 repeats of the trace, well
 # within the trace clock's int32 count of periods, and one chunk ~3e5, which float32 counts
@@ -106,7 +106,7 @@ class Inputs:
         return int(self.time_s.shape[-1])
 
 
-def _check_trace(time_s: np.ndarray, bandwidth_mbps: np.ndarray) -> None:
+def check_trace(time_s: np.ndarray, bandwidth_mbps: np.ndarray) -> None:
     if time_s.ndim != 1 or bandwidth_mbps.ndim != 1:
         raise ValueError(
             f"trace: time_s and bandwidth_mbps must be 1-D, got shapes {time_s.shape} and "
@@ -159,7 +159,7 @@ def _check_trace(time_s: np.ndarray, bandwidth_mbps: np.ndarray) -> None:
 def _pad_trace(
     time_s: np.ndarray, bandwidth_mbps: np.ndarray, start: float, max_len: int
 ) -> tuple[np.ndarray, np.ndarray, int, float]:
-    _check_trace(time_s, bandwidth_mbps)
+    check_trace(time_s, bandwidth_mbps)
     n = time_s.shape[0]
     if n > max_len:
         raise ValueError(
@@ -211,7 +211,7 @@ def load_trace(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         ) from None
     time_s, bandwidth_mbps = np.array(times), np.array(bandwidths)
     try:
-        _check_trace(time_s, bandwidth_mbps)
+        check_trace(time_s, bandwidth_mbps)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
     return time_s, bandwidth_mbps
@@ -352,7 +352,7 @@ def resample_trace(
     whole window too."""
     time_s = np.asarray(time_s, np.float64)
     bandwidth_mbps = np.asarray(bandwidth_mbps, np.float64)
-    _check_trace(time_s, bandwidth_mbps)
+    check_trace(time_s, bandwidth_mbps)
     hold = _last_hold_s(time_s, last_sample_s, 1e-9)
     sample_s = float(sample_s)
     if not (math.isfinite(sample_s) and sample_s > 0):
@@ -380,7 +380,7 @@ def window_means(
     return np.diff(np.interp(edges, knots, cum)) / window_s
 
 
-def _load_trace_banks(
+def load_trace_banks(
     trace_dir: str,
     max_len: int | None,
     test_dir: str | None = None,
@@ -466,7 +466,7 @@ def _load_trace_banks(
     return sets, [trace for _, trace in train_set]
 
 
-def _as_inputs(bank: dict[str, np.ndarray]) -> Inputs:
+def as_inputs(bank: dict[str, np.ndarray]) -> Inputs:
     return Inputs(
         time_s=jnp.asarray(bank["time_s"], jnp.float32),
         bandwidth_mbps=jnp.asarray(bank["bandwidth_mbps"], jnp.float32),
@@ -475,7 +475,7 @@ def _as_inputs(bank: dict[str, np.ndarray]) -> Inputs:
     )
 
 
-def _sample_from_bank(key: jax.Array, bank: Inputs, log_probs: jax.Array | None = None) -> Inputs:
+def sample_from_bank(key: jax.Array, bank: Inputs, log_probs: jax.Array | None = None) -> Inputs:
     """A trace of the bank, drawn uniformly (or with the log-probabilities ``log_probs``, one per
     trace), from a uniform offset into it."""
     k_trace, k_start = jax.random.split(key)
