@@ -52,7 +52,7 @@ import numpy as np
 from flax import struct
 from mujoco import rollout
 
-from envs.mjx.physics import Physics, compile_model
+from envs.mjx.backend import Physics, compile_model
 
 _S = mujoco.mjtState
 STATE_SPEC = _S.mjSTATE_FULLPHYSICS
