@@ -3,6 +3,8 @@
 Input repeatability (paper section 5): every one of the ``k`` rollouts of an input sequence
 replays the same ``z``; they differ only through the policy's and the environment's own
 randomness. The result is ``[n, k, T, ...]``, the shape the group and meta baselines need.
+The test rollouts (``rollout_test_inputs``) are one per test input, from the env, its
+parameters, a policy and one key alone.
 Episodes that end before ``T`` steps get ``mask = 0`` from then on. Without ``early_exit`` a
 ``lax.scan`` runs all ``T`` steps and an ended episode keeps stepping (reward 0). With it, the
 whole batch steps in chunks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
