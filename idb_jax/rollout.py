@@ -3,6 +3,8 @@
 Input repeatability (paper section 5): every one of the ``k`` rollouts of an input sequence
 replays the same ``z``; they differ only through the policy's and the environment's own
 randomness. The result is ``[n, k, T, ...]``, the shape the group and meta baselines need.
+The test rollouts (``rollout_test_inputs``) are one per test input, from the env, its
+parameters, a policy and one key alone.
 Episodes that end before ``T`` steps get ``mask = 0`` from then on. Without ``early_exit`` a
 ``lax.scan`` runs all ``T`` steps and an ended episode keeps stepping (reward 0). With it, the
 whole batch steps in chunks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
@@ -193,6 +195,27 @@ def _rollouts(
     obs, state, step_keys = over_batch(start)(inputs, keys)
     step = functools.partial(_one_step, env, env_params, policy)
     return _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, every)
+
+
+def rollout_test_inputs(
+    env: Any,
+    env_params: Any,
+    policy: RolloutPolicy,
+    test_inputs: Any,
+    key: jax.Array,
+    unroll: int = 1,
+    early_exit: bool = False,
+) -> Trajectory:
+    """One rollout of ``policy`` per test input (leading axis ``B``), ``Trajectory [B, T]``.
+
+    The rollouts' keys are split from ``key`` alone, so every policy tested with the same key
+    meets the same randomness on the same inputs: the scores are paired.
+    """
+    num = jax.tree.leaves(test_inputs)[0].shape[0]
+    keys = jax.random.split(key, num)
+    return rollout_batch(
+        env, env_params, policy, test_inputs, keys, unroll=unroll, early_exit=early_exit
+    )
 
 
 def episode_returns(traj: Trajectory) -> jax.Array:
