@@ -47,10 +47,17 @@ def run_env(env: str, args) -> dict:
         if out["heuristics"] is None:
             out["heuristics"] = {k: float(v.mean()) for k, v in heuristics.items()}
         if env == "load_balance_2":
-            params = result.params
-            if cfg.num_seeds > 1:
-                params = jax.tree.map(lambda x: x[0], params)
-            grids[baseline], extent = policy_grid(trainer, params)
+            per_seed = []
+            for s in range(cfg.num_seeds):
+                params = result.params
+                if cfg.num_seeds > 1:
+                    params = jax.tree.map(lambda x, s=s: x[s], params)
+                grid, extent = policy_grid(trainer, params)
+                per_seed.append(grid)
+            grids[baseline] = per_seed[0]
+            # every seed's grid, so that runs of separate processes can be drawn together
+            record["heatmap_grid_per_seed"] = np.asarray(per_seed).round(4).tolist()
+            record["heatmap_extent"] = [float(v) for v in extent]
         print(
             f"  {env} {baseline:6} final test return {final_mean:12.1f} +- {final_std:9.1f}"
             f"  ({record['seconds']:.0f} s)",
