@@ -47,6 +47,9 @@ THEOREM_SAMPLES = {
     "walker2d_wind": 256,
 }
 SLOW_THEOREM_ENVS = {"walker2d_wind"}  # about a minute of MJX compiling on a CPU
+# Out of the default run for time (`pytest -m slow` runs it): the ten-server env is the
+# two-server one's code with more servers, whose inputs load_balance_2 covers
+SLOW_MARKED_THEOREM_ENVS = {"load_balance"}
 MJX_KWARGS = {"episode_length": 24}  # of the MJX env: as long as the discrete envs' episodes
 NUM_FIT, NUM_PILOT, NUM_RANDOM_DIRECTIONS, MAX_Z = 32, 64, 3, 4.0
 POLICY_SCALE = 30.0
@@ -702,7 +705,14 @@ def trainer_values(name, data: Collected) -> np.ndarray:
 @pytest.mark.parametrize(
     "env",
     [
-        pytest.param(e, marks=pytest.mark.manual if e in SLOW_THEOREM_ENVS else ())
+        pytest.param(
+            e,
+            marks=pytest.mark.manual
+            if e in SLOW_THEOREM_ENVS
+            else pytest.mark.slow
+            if e in SLOW_MARKED_THEOREM_ENVS
+            else (),
+        )
         for e in THEOREM_ENVS
     ],
 )
