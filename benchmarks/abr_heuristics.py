@@ -16,7 +16,6 @@ future trace: an upper reference, marked "(oracle)".
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,13 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 import envs.heuristics
-from benchmarks.abr_sessions import add_wins_vs_robust_mpc, heuristic_sessions, summarize, table
+from benchmarks.abr_sessions import (
+    add_wins_vs_robust_mpc,
+    heuristic_sessions,
+    summarize,
+    table,
+    write_record,
+)
 from idb_jax import Trainer, from_preset
 
 
@@ -82,11 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
         "rows": rows,
         "per_session_qoe": {k: v.tolist() for k, v in qoe.items()},
     }
-    if args.out is not None:
-        args.out.write_text(json.dumps(record))
-    if args.json:
-        print(json.dumps(record))
-    return record
+    return write_record(record, args.out, args.json)
 
 
 if __name__ == "__main__":

@@ -83,6 +83,15 @@ def add_wins_vs_robust_mpc(rows: dict[str, dict], qoe: dict[str, np.ndarray]) ->
             }  # fmt: skip
 
 
+def write_record(record: dict, out, as_json: bool) -> dict:
+    """Write ``record`` as JSON to ``out`` (a path, or None) and print it with ``as_json``."""
+    if out is not None:
+        out.write_text(json.dumps(record))
+    if as_json:
+        print(json.dumps(record))
+    return record
+
+
 def table(rows: dict[str, dict], sessions: int, where: str) -> str:
     lines = [
         f"abr: {sessions} test sessions ({where}); learned policies: mean +- std over seeds",
@@ -164,11 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = dict(sorted(rows.items(), key=lambda kv: -kv[1]["qoe"]["mean"]))
     print(table(rows, sessions, where))
     record = {"where": where, "sessions": sessions, "rows": rows, "per_session_qoe": per_session}
-    if args.out is not None:
-        args.out.write_text(json.dumps(record))
-    if args.json:
-        print(json.dumps(record))
-    return record
+    return write_record(record, args.out, args.json)
 
 
 if __name__ == "__main__":

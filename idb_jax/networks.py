@@ -152,9 +152,6 @@ class DiagonalGaussian(NamedTuple):
         )
 
 
-POLICY_NETWORKS = ("mlp", "pensieve")
-
-
 def make_policy_network(
     env: Any, env_params: Any, hidden_sizes: Sequence[int], network: str = "mlp"
 ):

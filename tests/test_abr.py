@@ -74,7 +74,7 @@ def _policy_rollout(params, inputs, policy):
         obs, state, reward, done, info = ENV.step(key, state, action, params)
         return (obs, state), (action, reward, info)
 
-    return jax.lax.scan(body, (obs, state), jax.random.split(KEY, N))[1]
+    return jax.lax.scan(body, (obs, state), jax.random.split(KEY, params.num_chunks))[1]
 
 
 policy_rollout = jax.jit(jax.vmap(_policy_rollout, in_axes=(None, 0, None)), static_argnums=2)
@@ -675,20 +675,7 @@ def test_heuristics_match_reference_along_episodes(heuristic_runs, trace):
 SHORT = envs.make("abr", num_chunks=30).default_params
 
 
-def _short_rollout(params, inputs, policy):
-    obs, state = ENV.reset(KEY, params, inputs)
-
-    def body(carry, key):
-        obs, state = carry
-        action = policy(key, obs, state, params)
-        obs, state, reward, done, info = ENV.step(key, state, action, params)
-        return (obs, state), (action, reward)
-
-    keys = jax.random.split(KEY, params.num_chunks)
-    return jax.lax.scan(body, (obs, state), keys)[1]
-
-
-short_rollout = jax.jit(_short_rollout, static_argnums=2)
+short_rollout = jax.jit(lambda p, z, policy: _policy_rollout(p, z, policy)[:2], static_argnums=2)
 ORACLE_3 = abr.make_oracle_mpc(horizon=3)
 
 
