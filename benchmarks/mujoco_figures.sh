@@ -13,7 +13,8 @@
 #     ENV=halfcheetah_tiles bash benchmarks/mujoco_figures.sh ppo 480 runs/mujoco
 #     BASELINES="state meta" ENV=walker2d_wind_pomdp bash benchmarks/mujoco_figures.sh trpo 600
 #
-# BASELINES picks the runs; ENV_KWARGS (JSON) and EXTRA (more train.py flags) change the setup,
+# BASELINES picks the runs; ITERATIONS is where every run stops (default: at the time limit);
+# ENV_KWARGS (JSON) and EXTRA (more train.py flags) change the setup,
 # e.g. three runs sharing a 2-core CPU, one C thread each, or a quick try:
 #     BASELINES="state multi meta" EXTRA="--physics-threads 1" \
 #         bash benchmarks/mujoco_figures.sh trpo 10800 runs/cpu
@@ -35,7 +36,7 @@ esac
 train_args=$(python benchmarks/reproduce_mujoco.py --algo "$algo" --num-inputs "${NUM_INPUTS:-8}" \
     --num-test-inputs "${NUM_TEST:-100}" --print-train-args)
 exec python benchmarks/reproduce_paper_scale.py --env "$env" --env-kwargs "${ENV_KWARGS:-{\}}" \
-    --baselines ${BASELINES:-state group multi meta meta_head} --seeds 3 --iterations 100000 \
+    --baselines ${BASELINES:-state group multi meta meta_head} --seeds 3 --iterations "${ITERATIONS:-100000}" \
     --eval-every "${EVAL_EVERY:-20}" --sweep --train-args "$train_args ${EXTRA:-}" \
     --root "$root/${algo}_$env" --time-limit "$seconds" --memory-fraction "${MEM_FRACTION:-0.2}" \
     --json
