@@ -395,11 +395,21 @@ def test_arm_tracks_the_replayed_target(arm):
 
 def test_arm_cannot_collide_and_mjx_gets_the_cpu_fusion_flag():
     """No geom pair of the arm passes MuJoCo's contype/conaffinity filter, so contacts never
-    occur; and importing ``envs.mjx`` chose XLA's older CPU emitters (``physics``)."""
+    occur; and importing ``envs.mjx`` chose XLA's older CPU emitters (``physics``) where this
+    jaxlib has them."""
     m = envs.make("arm7dof_tracking")._mj_model
     ct, ca = m.geom_contype, m.geom_conaffinity
     assert not np.any((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :]))
-    assert physics.CPU_FUSION_FLAG in os.environ.get("XLA_FLAGS", "").split()
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    assert (physics.CPU_FUSION_FLAG in flags) == physics._jaxlib_knows_cpu_fusion_flag()
+
+
+def test_the_cpu_fusion_flag_is_set_only_for_a_jaxlib_that_knows_it():
+    """jaxlib 0.11 aborts at start on the flag (unknown there): only 0.10 gets it."""
+    known = physics._jaxlib_knows_cpu_fusion_flag
+    assert known("0.10.2") and known("0.10.0")
+    assert not known("0.11.2") and not known("0.9.2") and not known("1.0.0")
+    assert not known("not-a-version")
 
 
 def test_warp_import_messages(tmp_path, capsys):

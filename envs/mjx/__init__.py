@@ -16,6 +16,7 @@ conventions:
 
 Importing any of these environments (``envs.mjx.physics``) adds
 ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (unless that flag is set there
-already): see ``physics.prefer_legacy_cpu_fusion``. This package itself imports nothing, so
+already, or the jaxlib is not 0.10, whose XLA has it): see
+``physics.prefer_legacy_cpu_fusion``. This package itself imports nothing, so
 ``envs.registered()`` and the non-MJX environments leave XLA's flags alone.
 """

@@ -24,6 +24,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import importlib
+import importlib.metadata
 import importlib.resources
 import io
 import os
@@ -66,12 +67,28 @@ mjx = import_without_lines("mujoco.mjx", WARP_IMPORT_MESSAGES)
 # depth. On a 2-core CPU, one vmapped ``mjx.step`` of the 10-level pusher arm took about 0.1 s
 # at batch 1 and 6 s at batch 16, against about 2 ms for batch 16 with XLA's older emitters
 # (docs/RESULTS.md, "arm7dof_tracking on the CPU"). The flag only chooses how XLA generates CPU
-# code; GPUs ignore it.
+# code. jaxlib 0.11 no longer knows it, and XLA aborts the process at start on an unknown flag
+# in XLA_FLAGS (seen with jaxlib 0.11.2 on an H100: every MJX training run died at once), so it
+# is set only for the jaxlib versions known to have it.
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+CPU_FUSION_FLAG_JAXLIB = ((0, 10), (0, 10))  # first and last (major, minor) that know it
+
+
+def _jaxlib_knows_cpu_fusion_flag(version: str | None = None) -> bool:
+    """Whether this jaxlib (or ``version``) is one of ``CPU_FUSION_FLAG_JAXLIB``; False when
+    the version cannot be read (an unknown flag is fatal, a slow arm is not)."""
+    try:
+        version = version or importlib.metadata.version("jaxlib")
+        major_minor = tuple(int(part) for part in version.split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return False
+    first, last = CPU_FUSION_FLAG_JAXLIB
+    return first <= major_minor <= last
 
 
 def prefer_legacy_cpu_fusion() -> bool:
-    """Add ``CPU_FUSION_FLAG`` to ``XLA_FLAGS`` unless that setting is already chosen there.
+    """Add ``CPU_FUSION_FLAG`` to ``XLA_FLAGS`` unless that setting is already chosen there,
+    or this jaxlib does not know the flag.
 
     XLA reads ``XLA_FLAGS`` once, when JAX first starts a backend, so this runs when
     ``envs.mjx`` is imported. Returns whether the flag is (or will be) in effect; warns when the
@@ -80,6 +97,8 @@ def prefer_legacy_cpu_fusion() -> bool:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" in flags:
         return CPU_FUSION_FLAG in flags.split()
+    if not _jaxlib_knows_cpu_fusion_flag():
+        return False
     try:
         from jax._src.xla_bridge import backends_are_initialized
     except ImportError:  # a JAX without it: assume not started
