@@ -296,9 +296,18 @@ def main(argv: list[str] | None = None) -> dict:
         for prefix, side in sides.items():
             for chunk in (0, args.chunk_size) if chunked else (0,):
                 rollout = make_rollout(side, side.default_params, policies[policy], chunk)
-                timing = compile_then_time(
-                    rollout, keys, inputs, repeats=repeats, max_seconds=args.max_seconds
-                )
+                run = f"{prefix}{f'chunks of {chunk}' if chunk else 'vmap'}"
+                try:
+                    timing = compile_then_time(
+                        rollout, keys, inputs, repeats=repeats, max_seconds=args.max_seconds
+                    )
+                except jax.errors.JaxRuntimeError as e:
+                    if "RESOURCE_EXHAUSTED" not in str(e):
+                        raise
+                    # a batch too large for the device's memory: say so, go on (chunks may fit)
+                    row[run] = {"out_of_memory": True}
+                    print(f"{run:>22} {batch:>7} {'out of memory':>14}", flush=True)
+                    continue
                 returns = np.asarray(timing.first, np.float64)
                 steps, median = batch * length, statistics.median(timing.times)
                 # Same inputs as the reference's episodes (fold_in(key(seed), i)): same returns.
@@ -316,7 +325,6 @@ def main(argv: list[str] | None = None) -> dict:
                     "compile_s": timing.compile_s,
                     "max_return_rel_diff": max(diffs) if check and diffs else None,
                 }
-                run = f"{prefix}{f'chunks of {chunk}' if chunk else 'vmap'}"
                 row[run] = r
                 diff = r["max_return_rel_diff"]
                 print(
@@ -326,7 +334,7 @@ def main(argv: list[str] | None = None) -> dict:
                     flush=True,
                 )
         # the plain vmap of this env keeps the keys of earlier versions of this output
-        results[str(batch)] = {**row["vmap"], "runs": row}
+        results[str(batch)] = {**row["vmap"], "runs": row}  # out_of_memory where it was
     out = {
         "env": args.env,
         "policy": policy,
