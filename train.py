@@ -25,6 +25,7 @@ import contextlib
 import dataclasses
 import functools
 import io
+import json
 import math
 import re
 import shlex
@@ -42,6 +43,28 @@ import tyro
 import envs
 from idb_jax import TrainConfig, from_preset
 from idb_jax.config import Baseline
+
+
+def _json_dict(args: list[str]) -> dict[str, Any]:
+    try:
+        value = json.loads(args[0])
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"--env-kwargs must be a JSON object, e.g. '{{\"num_jobs\": 100}}': {e}"
+        ) from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object, got {args[0]!r}")
+    return value
+
+
+# --env-kwargs reads a JSON object (tyro would take KEY VALUE pairs of strings)
+JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1,
+    metavar="JSON",
+    instance_from_str=_json_dict,
+    is_instance=lambda x: isinstance(x, dict),
+    str_from_instance=lambda x: [json.dumps(x)],
+)
 
 
 @dataclass(frozen=True)
@@ -147,6 +170,8 @@ def _group(name: str, cls: type, names: list[str]) -> type:
         hint = hints[n]
         if cls is TrainConfig and n == "env":  # tyro lists the registered names, and checks
             hint = Literal[tuple(envs.registered())]
+        if cls is TrainConfig and n == "env_kwargs":
+            hint = Annotated[hint, JSON_DICT]
         f = fields[n]
         default = (
             dataclasses.field(default_factory=f.default_factory)
@@ -525,6 +550,7 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         lock_run,
         read_sweep,
         resume_changes,
+        save_config,
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
@@ -535,7 +561,7 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
-            print(f"config written to {cfg.save(run.save_config)}")
+            print(f"config written to {save_config(cfg, run.save_config)}")
             return 0
         if run.resume is not None:
             locks.enter_context(lock_run(run.resume))  # first: a second process stops here

@@ -1,18 +1,10 @@
 """``TrainConfig``: every hyperparameter of a run, validated on construction.
 
-Defaults are the paper's (appendix K) for the discrete environments: A2C, Adam at 1e-3,
-gamma 0.995, 64-32 ReLU networks, 16 rollouts per iteration, an entropy bonus decayed
-linearly to 0.001 over 10,000 iterations; the meta baseline (Algorithm 1) adapts with 5 SGD
-steps and learns at 1e-3. Where a default departs from the paper, docs/CONFIG.md says why: the
-entropy bonus starts at 0.01, not 1; the value networks read the step index and fit with
-Huber's loss; the inner learning rate is 1e-2. Two baselines are ours, not the paper's:
-``meta_head`` (Algorithm 1 plus a per-step bias adapted exactly) and ``group_residual``. The
-dataclass is also the command line of ``train.py`` (tyro): each field's docstring, a line or
-two, is its ``--help``; per-environment settings are presets (``idb_jax.presets``).
-
-This module imports nothing else of ``idb_jax``: the choices of ``algo`` and ``baseline`` are
-``Literal`` types here, equal to the keys of ``idb_jax.algos.REGISTRY`` and
-``idb_jax.baselines.REGISTRY`` (a test keeps them so).
+Defaults are the paper's (appendix K) for the discrete environments; docs/CONFIG.md says where
+and why a default departs from it. The dataclass is also ``train.py``'s command line: each
+field's docstring is its ``--help``; ``idb_jax.config_checks`` holds the checks of the values.
+The two import nothing else of ``idb_jax``: the ``Literal`` choices of ``algo`` and
+``baseline`` equal the registries' keys (a test keeps them so).
 """
 
 from __future__ import annotations
@@ -20,18 +12,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
-import tempfile
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
-
-import tyro
+from typing import Any, Literal
 
 import envs  # the registry only; environments import lazily
-from envs.typecheck import INT32, IntRange
+from envs.typecheck import INT32
 from envs.typecheck import check as check_type
+from idb_jax.config_checks import SEEDS, validate
 
 Algo = Literal["a2c", "ppo", "trpo"]
 Baseline = Literal[
@@ -49,39 +38,12 @@ Preset = Literal[
     "arm7dof_tracking",
 ]
 PRESETS_NAMES: tuple[str, ...] = typing.get_args(Preset)
-ALGOS: tuple[str, ...] = typing.get_args(Algo)  # in the registry's order: the messages list them
+ALGOS: tuple[str, ...] = typing.get_args(Algo)  # in the registry's order
 BASELINES: tuple[str, ...] = typing.get_args(Baseline)
 # Checked as strings by type and against the choices by ``validate``, whose message names them.
 _CHOICES = {"algo": str, "baseline": str, "preset": str | None}
 # The seeds' range; every other integer field must fit int32 (``envs.typecheck.INT32``).
-SEEDS = IntRange(
-    0,
-    2**32 - 1,
-    "JAX's random keys take 32-bit seeds: any other integer gives the key of one of these, "
-    "2**32 that of seed 0",
-)
 _INT_RANGES = {"seed": SEEDS, "test_seed": SEEDS}
-
-
-def _json_dict(args: list[str]) -> dict[str, Any]:
-    try:
-        value = json.loads(args[0])
-    except json.JSONDecodeError as e:
-        raise ValueError(
-            f"--env-kwargs must be a JSON object, e.g. '{{\"num_jobs\": 100}}': {e}"
-        ) from None
-    if not isinstance(value, dict):
-        raise ValueError(f"--env-kwargs must be a JSON object, got {args[0]!r}")
-    return value
-
-
-_JSON_DICT = tyro.constructors.PrimitiveConstructorSpec(
-    nargs=1,
-    metavar="JSON",
-    instance_from_str=_json_dict,
-    is_instance=lambda x: isinstance(x, dict),
-    str_from_instance=lambda x: [json.dumps(x)],
-)
 
 
 @dataclass(frozen=True)
@@ -98,7 +60,7 @@ class TrainConfig:
     """state V(s); group (mean of the other rollouts of an input); multi (N value networks, N
     fixed inputs); meta (Algorithm 1's MAML network); lstm V(s, z_{t:}); ours: meta_head,
     group_residual, future (V(s, z_{t:}) from summaries of the future inputs; docs/CONFIG.md)."""
-    env_kwargs: Annotated[dict[str, Any], _JSON_DICT] = field(default_factory=dict)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Overrides of the environment's default parameters, as JSON on the command line, e.g.
     --env-kwargs '{"num_jobs": 100}'."""
     physics: Literal["auto", "c", "mjx"] = "auto"
@@ -276,7 +238,7 @@ class TrainConfig:
     def from_dict(cls, values: dict[str, Any]) -> TrainConfig:
         """The inverse of ``to_dict``; missing fields take their defaults, unknown ones are an
         error (a typo in a config file must not be silently ignored)."""
-        values = _migrated(values)
+        values = migrated(values)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
@@ -286,9 +248,9 @@ class TrainConfig:
             )
         return cls(**values)  # each value checked against its annotation in __post_init__
 
-    def save(self, path: str | Path) -> Path:
-        """Write the config as JSON, atomically (a crash never leaves half a file)."""
-        return write_atomic(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+    def to_json(self) -> str:
+        """The text of a config file (``load`` reads it; ``idb_jax.runs.save_config`` writes it)."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
@@ -329,7 +291,7 @@ def _explicit_test_sessions(env: Any, env_kwargs: Any, default: str) -> Any:
     return env_kwargs
 
 
-def _migrated(values: dict[str, Any]) -> dict[str, Any]:
+def migrated(values: dict[str, Any]) -> dict[str, Any]:
     """Config files of older versions, as today's fields:
 
     - before 2026-12-18 they had ``meta_step_head`` (default true): ``meta`` with it on is
@@ -356,31 +318,6 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def write_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so
-    readers (and a resumed run after a crash) see the old file or the new one, never a torn one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _check(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
-
-
 @functools.cache
 def field_types() -> dict[str, Any]:
     """``TrainConfig``'s fields and their annotations (resolved; ``Annotated`` extras off)."""
@@ -402,193 +339,3 @@ def conform_fields(cfg: TrainConfig) -> dict[str, Any]:
         if type(conformed) is not type(value) or conformed != value:
             changed[name] = conformed
     return changed
-
-
-def validate(cfg: TrainConfig) -> None:
-    """Raise ``ValueError`` naming the field and what it allows; cheap, no JAX work. The types
-    are checked first (``conform_fields``), so the checks below compare numbers with numbers."""
-    conform_fields(cfg)
-    _check(
-        cfg.env in envs.registered(),
-        f"env={cfg.env!r} is not registered; choose one of: {', '.join(envs.registered())}",
-    )
-    if not envs.has_physics(cfg.env):
-        _check(
-            cfg.physics == "auto" and cfg.physics_threads is None,
-            f"physics={cfg.physics!r} and physics_threads={cfg.physics_threads!r} choose how a "
-            f"MuJoCo env is stepped; {cfg.env} has one simulator: leave them at auto and None",
-        )
-    for name in envs.PHYSICS_OPTIONS:
-        given = cfg.env_kwargs.get(name)
-        ours = getattr(cfg, name)
-        _check(
-            given is None or ours in (given, "auto", None),
-            f"env_kwargs gives {name}={given!r} but the config's {name} is {ours!r}; give it once",
-        )
-    _check(
-        cfg.physics_threads is None or cfg.physics_threads >= 1,
-        f"physics_threads must be >= 1 (or None: the CPUs), got {cfg.physics_threads}",
-    )
-    _check(
-        cfg.preset is None or cfg.preset in PRESETS_NAMES,
-        f"preset={cfg.preset!r} is unknown; choose one of: {', '.join(PRESETS_NAMES)}",
-    )
-    # A preset is named after its env. The field only records where the values came from
-    # (from_preset sets them): a config that names a preset must at least train its env.
-    if cfg.preset is not None and cfg.env != cfg.preset:
-        own = f" or use preset {cfg.env!r}" if cfg.env in PRESETS_NAMES else ""
-        raise ValueError(
-            f"preset={cfg.preset!r} is the settings of env {cfg.preset!r}, but env={cfg.env!r}: "
-            f"the preset field only records where a config's values came from and sets none of "
-            f"them. Start from the preset with idb_jax.from_preset({cfg.preset!r}, ...) or "
-            f"train.py --preset {cfg.preset} (and keep its env), or, to train {cfg.env}, drop "
-            f"the preset{own}"
-        )
-    _check(cfg.algo in ALGOS, f"algo={cfg.algo!r} is unknown; choose one of: {', '.join(ALGOS)}")
-    _check(
-        cfg.baseline in BASELINES,
-        f"baseline={cfg.baseline!r} is unknown; choose one of: {', '.join(BASELINES)}",
-    )
-    for name in ("num_iterations", "num_inputs", "rollouts_per_input", "num_seeds"):
-        value = getattr(cfg, name)
-        _check(
-            isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
-        )
-    last_seed = cfg.seed + cfg.num_seeds - 1
-    _check(
-        last_seed <= SEEDS.high,
-        f"seed={cfg.seed} with num_seeds={cfg.num_seeds} trains seeds up to {last_seed}, but a "
-        f"seed is at most {SEEDS.high} ({SEEDS.why}); lower seed or num_seeds",
-    )
-    for name in (
-        "eval_every",
-        "num_test_inputs",
-        "entropy_decay_iterations",
-        "unroll",
-        "ppo_epochs",
-        "ppo_minibatches",
-        "trpo_cg_iterations",
-        "trpo_fisher_every",
-        "trpo_backtrack_steps",
-    ):
-        value = getattr(cfg, name)
-        _check(
-            isinstance(value, int) and value >= 1, f"{name} must be an integer >= 1, got {value!r}"
-        )
-    _check(0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}")
-    _check(0.0 <= cfg.gae_lambda <= 1.0, f"gae_lambda must be in [0, 1], got {cfg.gae_lambda}")
-    _check(cfg.ppo_clip > 0, f"ppo_clip must be > 0, got {cfg.ppo_clip}")
-    _check(cfg.trpo_max_kl > 0, f"trpo_max_kl must be > 0, got {cfg.trpo_max_kl}")
-    _check(
-        cfg.trpo_chunk_steps is None
-        or (isinstance(cfg.trpo_chunk_steps, int) and cfg.trpo_chunk_steps >= 1),
-        f"trpo_chunk_steps must be an integer >= 1 (or None: every step slot in one pass), "
-        f"got {cfg.trpo_chunk_steps!r}",
-    )
-    _check(cfg.trpo_cg_damping >= 0, f"trpo_cg_damping must be >= 0, got {cfg.trpo_cg_damping}")
-    _check(
-        0.0 < cfg.trpo_backtrack_ratio < 1.0,
-        f"trpo_backtrack_ratio must be in (0, 1), got {cfg.trpo_backtrack_ratio}",
-    )
-    for name in (
-        "learning_rate",
-        "value_learning_rate",
-        "meta_learning_rate",
-        "inner_learning_rate",
-    ):
-        value = getattr(cfg, name)
-        _check(value > 0, f"{name} must be > 0, got {value}")
-    _check(cfg.entropy_start >= 0 and cfg.entropy_end >= 0, "entropy weights must be >= 0")
-    _check(
-        cfg.reward_scale is None or cfg.reward_scale > 0,
-        f"reward_scale must be > 0 (or None for the env's hint), got {cfg.reward_scale}",
-    )
-    _check(
-        cfg.max_grad_norm is None or cfg.max_grad_norm > 0,
-        f"max_grad_norm must be > 0 or None (no clipping), got {cfg.max_grad_norm}: 0 would "
-        f"freeze the policy and a negative norm flip the gradient",
-    )
-    _check(
-        len(cfg.hidden_sizes) >= 1 and all(h >= 1 for h in cfg.hidden_sizes),
-        f"hidden_sizes must be non-empty positive sizes, got {cfg.hidden_sizes}",
-    )
-    if cfg.baseline in ("group", "group_residual"):
-        _check(
-            cfg.rollouts_per_input >= 2,
-            f"baseline={cfg.baseline!r} needs rollouts_per_input >= 2 (the other rollouts of the "
-            f"same input), got {cfg.rollouts_per_input}",
-        )
-    if cfg.baseline in ("meta", "meta_head"):
-        k = cfg.rollouts_per_input
-        _check(
-            k >= 2 and k % 2 == 0,
-            f"baseline={cfg.baseline!r} adapts on one half of the k rollouts of an input and "
-            f"predicts the other (Algorithm 1), so rollouts_per_input must be even and >= 2, "
-            f"got {k}",
-        )
-        _check(cfg.inner_steps >= 1, f"inner_steps must be >= 1, got {cfg.inner_steps}")
-        _check(
-            cfg.inner_max_grad_norm is None or cfg.inner_max_grad_norm > 0,
-            f"inner_max_grad_norm must be > 0 or None, got {cfg.inner_max_grad_norm}",
-        )
-        _check(
-            cfg.inner_sample_steps is None or cfg.inner_sample_steps >= 1,
-            f"inner_sample_steps must be >= 1 or None, got {cfg.inner_sample_steps}",
-        )
-    if cfg.baseline == "multi":
-        _check(
-            cfg.num_value_networks >= 1,
-            f"baseline='multi' needs num_value_networks >= 1, got {cfg.num_value_networks}",
-        )
-        _check(
-            cfg.num_inputs <= cfg.num_value_networks,
-            f"baseline='multi' draws num_inputs={cfg.num_inputs} distinct sequences per "
-            f"iteration from num_value_networks={cfg.num_value_networks}; need num_inputs <= "
-            f"num_value_networks",
-        )
-    _check(cfg.lstm_size >= 1, f"lstm_size must be >= 1, got {cfg.lstm_size}")
-    _check(
-        cfg.policy_network != "pensieve" or cfg.env == "abr",
-        f"policy_network='pensieve' is Pensieve's ABR network and reads abr's observation "
-        f"layout; env={cfg.env!r} takes policy_network='mlp'",
-    )
-    _check(
-        all(0.0 <= d < 1.0 for d in cfg.lstm_future_decays),
-        f"lstm_future_decays must each be in [0, 1), got {cfg.lstm_future_decays}",
-    )
-    _check(
-        all(isinstance(h, int) and h >= 1 for h in cfg.future_horizons),
-        f"future_horizons must each be an integer >= 1, got {cfg.future_horizons}",
-    )
-    _check(
-        all(0.0 <= d < 1.0 for d in cfg.future_decays),
-        f"future_decays must each be in [0, 1), got {cfg.future_decays}",
-    )
-    _check(
-        isinstance(cfg.future_conv_channels, int) and cfg.future_conv_channels >= 0,
-        f"future_conv_channels must be an integer >= 0, got {cfg.future_conv_channels!r}",
-    )
-    _check(
-        len(cfg.future_conv_dilations) >= 1
-        and all(isinstance(d, int) and d >= 1 for d in cfg.future_conv_dilations),
-        f"future_conv_dilations must be non-empty integers >= 1, got {cfg.future_conv_dilations}",
-    )
-    _check(
-        cfg.baseline != "future"
-        or bool(cfg.future_horizons or cfg.future_decays or cfg.future_conv_channels),
-        "baseline='future' with no future_horizons, future_decays nor future_conv_channels "
-        "reads nothing of the future inputs: that is the state baseline",
-    )
-    _check(
-        cfg.value_time_frequencies >= 0,
-        f"value_time_frequencies must be >= 0, got {cfg.value_time_frequencies}",
-    )
-    _check(
-        cfg.value_huber_delta is None or cfg.value_huber_delta > 0,
-        f"value_huber_delta must be > 0 or None, got {cfg.value_huber_delta}",
-    )
-    _check(
-        cfg.meta_head_strength > 0,
-        f"meta_head_strength must be > 0, got {cfg.meta_head_strength}",
-    )
-    _check(cfg.value_epochs >= 1, f"value_epochs must be >= 1, got {cfg.value_epochs}")

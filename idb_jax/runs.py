@@ -38,6 +38,7 @@ import logging
 import os
 import shlex
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -47,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from idb_jax.config import TrainConfig, _migrated, write_atomic
+from idb_jax.config import TrainConfig, migrated
 
 CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "config.json",
@@ -72,6 +73,31 @@ host threads, the rollout loop's unroll, stopping a batch once its episodes ende
 passes over the valid steps alone), never what it computes (beyond floating-point order).
 Every other field defines the experiment (``physics`` among them: it chooses the
 simulator)."""
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename, so
+    readers (and a resumed run after a crash) see the old file or the new one, never a torn one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_config(cfg: TrainConfig, path: str | Path) -> Path:
+    """Write ``cfg`` to the config file ``path`` (``TrainConfig.load`` reads it), atomically."""
+    return write_atomic(Path(path), cfg.to_json())
 
 
 class DamagedLogWarning(UserWarning):
@@ -342,9 +368,9 @@ def config_changes(before: dict[str, Any], after: TrainConfig) -> dict[str, tupl
     """``{field: (before, after)}`` for the fields a resume must not change silently (all
     but ``RESUME_MAY_CHANGE``); ``before`` is ``TrainConfig.to_dict`` of a config, as JSON
     gives it back (a field it lacks, added by a later version, counts as its default; an
-    older version's fields count as ``TrainConfig.from_dict`` reads them, ``_migrated``)."""
+    older version's fields count as ``TrainConfig.from_dict`` reads them, ``migrated``)."""
     new, defaults = after.to_dict(), TrainConfig().to_dict()
-    before = _migrated(before)
+    before = migrated(before)
     old = {k: before.get(k, defaults[k]) for k in new}
     return {k: (old[k], new[k]) for k in new if old[k] != new[k] and k not in RESUME_MAY_CHANGE}
 
@@ -475,7 +501,7 @@ class RunWriter:
         iterations), rewrites its logs to those rows (``_restore_log``) and records the
         ``changes`` to its config that ``--allow-config-change`` let through."""
         if resumed is None:
-            self.cfg.save(self.path / CONFIG)
+            save_config(self.cfg, self.path / CONFIG)
             if self.sweep is not None:
                 write_atomic(self.path / SWEEP, json.dumps(self.sweep, indent=2) + "\n")
         else:
@@ -490,7 +516,7 @@ class RunWriter:
                 change["changes"] = {k: {"before": a, "after": b} for k, (a, b) in changes.items()}
                 with open(self.path / CONFIG_CHANGES, "a") as f:
                     f.write(json.dumps(change) + "\n")
-            self.cfg.save(self.path / CONFIG)  # a resume may have raised num_iterations
+            save_config(self.cfg, self.path / CONFIG)  # a resume may have raised num_iterations
             self._columns = list(rows[0]) if rows else None
             self._restore_log(METRICS, _jsonl(rows), iteration)
             self._restore_log(METRICS_CSV, _csv(rows, self._columns) if rows else "", iteration)

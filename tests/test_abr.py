@@ -912,7 +912,7 @@ def test_config_files_of_older_versions_keep_their_test_sessions(tmp_path):
     sampled num_test_inputs sessions: loaded, it still does (and a resume sees no change);
     a config built now says per_trace, and keeps it through a save and a load."""
     from idb_jax import TrainConfig
-    from idb_jax.runs import config_changes
+    from idb_jax.runs import config_changes, save_config
 
     folder = str(tmp_path)
     old = {**TrainConfig(env="abr").to_dict(), "env_kwargs": {"test_trace_dir": folder}}
@@ -924,7 +924,7 @@ def test_config_files_of_older_versions_keep_their_test_sessions(tmp_path):
     assert "env_kwargs" in config_changes(old, per_trace)  # a resume would see the change
     new = TrainConfig(env="abr", env_kwargs={"test_trace_dir": folder})
     assert new.env_kwargs["test_sessions"] == "per_trace"
-    assert TrainConfig.load(new.save(tmp_path / "c.json")) == new
+    assert TrainConfig.load(save_config(new, tmp_path / "c.json")) == new
     norway = TrainConfig.from_dict(TrainConfig(env="abr").to_dict())
     assert norway.env_kwargs == {}  # no test_trace_dir: nothing added
 
@@ -1102,11 +1102,11 @@ def test_relative_test_trace_dir(tmp_path, monkeypatch, capsys):
     cfg, _ = cli.parse(argv)
     assert cfg.env_kwargs["test_trace_dir"] == str((tmp_path / "a" / "traces").resolve())
     from idb_jax.checkpoint import Checkpointer
-    from idb_jax.runs import run_record
+    from idb_jax.runs import run_record, save_config
 
     # the run folder of this config at its first checkpoint, as train() writes it
     run_dir = tmp_path / "run"
-    cfg.save(run_dir / "config.json")
+    save_config(cfg, run_dir / "config.json")
     env = cfg.make_env()
     checkpoints = Checkpointer(run_dir / "checkpoints")
     record = run_record(cfg, env.input_data(env.default_params))

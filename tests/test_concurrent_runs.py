@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 from idb_jax import train
-from idb_jax.runs import default_run_dir
+from idb_jax.runs import default_run_dir, save_config
 from tests.conftest import tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,7 +49,7 @@ def test_concurrent_run_folders(tmp_path):
     for seed in SEEDS:  # in this process; it also fills the compilation cache the runs read
         alone[seed] = tmp_path / "alone" / str(seed)
         train(cfg.replace(seed=seed), run_dir=alone[seed])
-    config = cfg.save(tmp_path / "c.json")
+    config = save_config(cfg, tmp_path / "c.json")
     root = tmp_path / "runs"
     seeds = [SEEDS[i % len(SEEDS)] for i in range(PROCESSES)]
     procs = [

@@ -42,6 +42,7 @@ LAYERS = [
         "the parts a Trainer is made of: its config, algorithms and baselines",
         [
             "idb_jax.config",
+            "idb_jax.config_checks",
             "idb_jax.presets",
             "idb_jax.sweep",
             "idb_jax.sharding",

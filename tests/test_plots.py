@@ -121,9 +121,10 @@ def write_run(path, baseline: str, env: str = "load_balance_2") -> None:
     """A finished run folder's logs, written by hand (no training): two evaluations, two
     iterations of metrics, one heuristic."""
     from idb_jax import TrainConfig
+    from idb_jax.runs import save_config
 
     (path / "plots").mkdir(parents=True)
-    TrainConfig(env=env, baseline=baseline).save(path / "config.json")
+    save_config(TrainConfig(env=env, baseline=baseline), path / "config.json")
     evaluations = [
         {"iteration": i, "env_steps": 100.0 * i, "test_return_mean": -10.0 + i,
          "test_return_std": 0.0, "test_return_per_seed": [-10.0 + i]}

@@ -12,6 +12,7 @@ from benchmarks import reproduce_common
 from idb_jax import TrainConfig, from_preset, train
 from idb_jax.config import PRESETS_NAMES
 from idb_jax.presets import PRESETS, preset_fields
+from idb_jax.runs import save_config
 from tests.conftest import TINY_ENVS
 
 MJX_ENVS = ("walker2d_wind", "walker2d_wind_pomdp", "halfcheetah_tiles", "arm7dof_tracking")
@@ -46,7 +47,7 @@ def test_fields_given_with_a_preset_override_it_and_the_name_is_saved(tmp_path):
     cfg = from_preset("abr", entropy_end=1e-4, seed=3)
     assert cfg.entropy_end == 1e-4 and cfg.seed == 3
     assert cfg.entropy_start == preset_fields("abr")["entropy_start"]
-    loaded = TrainConfig.load(cfg.save(tmp_path / "c.json"))
+    loaded = TrainConfig.load(save_config(cfg, tmp_path / "c.json"))
     assert loaded == cfg and loaded.preset == "abr"
 
 

@@ -23,7 +23,7 @@ from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
 from idb_jax.config import BASELINES, field_types
 from idb_jax.loop import TrainingDiverged
-from idb_jax.runs import check_writable
+from idb_jax.runs import check_writable, save_config
 from tests.conftest import TINY_ENVS, no_compilation, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -388,18 +388,21 @@ def test_a_config_file_from_before_meta_head_loads_as_what_it_ran():
 def test_config_choices_are_the_registries():
     """TrainConfig's ``Literal`` choices of algo and baseline (which the command line offers and
     the messages list) are the registries' keys, in their order, so the two cannot drift; and
-    the config, like every env module, imports no other module of idb_jax."""
+    the config (config.py and its checks, config_checks.py), like every env module, imports no
+    other module of idb_jax."""
     from idb_jax.algos import REGISTRY as ALGOS
     from idb_jax.baselines import REGISTRY as BASELINES
 
     assert typing.get_args(field_types()["algo"]) == tuple(ALGOS)
     assert typing.get_args(field_types()["baseline"]) == tuple(BASELINES)
-    for file in [ROOT / "idb_jax" / "config.py", *sorted((ROOT / "envs").rglob("*.py"))]:
+    config = [ROOT / "idb_jax" / "config.py", ROOT / "idb_jax" / "config_checks.py"]
+    for file in [*config, *sorted((ROOT / "envs").rglob("*.py"))]:
         for node in ast.walk(ast.parse(file.read_text())):
             modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
             if isinstance(node, ast.ImportFrom):
                 modules = [node.module or ""]
-            assert not any(m.split(".")[0] == "idb_jax" for m in modules), (file, modules)
+            others = [m for m in modules if m != "idb_jax.config_checks"]
+            assert not any(m.split(".")[0] == "idb_jax" for m in others), (file, modules)
 
 
 def test_cli_offers_the_config_choices(capsys):
@@ -433,7 +436,7 @@ def test_every_env_parameter_type_checked():
 
 def tiny_checkpoint(run_dir: Path, cfg: TrainConfig, iteration: int) -> None:
     """A run folder with config.json and a checkpoint at ``iteration`` (numpy only)."""
-    cfg.save(run_dir / "config.json")
+    save_config(cfg, run_dir / "config.json")
     checkpoints = Checkpointer(run_dir / "checkpoints")
     checkpoints.save(iteration, {"x": np.zeros(2)}, {"eval_iteration": np.arange(2)})
     checkpoints.close()

@@ -23,7 +23,7 @@ from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.loop import TrainingDiverged
 from idb_jax.plot import plot_run
-from idb_jax.runs import load_run, read_jsonl
+from idb_jax.runs import load_run, read_jsonl, save_config
 from tests.conftest import TINY_ENVS, no_compilation, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,9 +31,22 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_config_round_trips_through_a_json_file(tmp_path):
     cfg = tiny_config(baseline="meta", hidden_sizes=(7, 5), reward_scale=3.0, seed=4)
-    back = TrainConfig.load(cfg.save(tmp_path / "c.json"))
+    back = TrainConfig.load(save_config(cfg, tmp_path / "c.json"))
     assert back == cfg
     assert back.differences(cfg.replace(seed=5)) == {"seed": (4, 5)}
+
+
+@pytest.mark.parametrize("name", ["config_defaults.json", "config_abr_preset.json"])
+def test_a_config_file_of_an_earlier_version_loads(name):
+    """config.json files as main wrote them at commit 7696bfa (tests/data/: the defaults, and
+    the abr preset with tuples, Nones and env_kwargs changed) load to the TrainConfig of their
+    values, each field as the file gives it."""
+    path = ROOT / "tests" / "data" / name
+    values = json.loads(path.read_text())
+    loaded = TrainConfig.load(path)
+    assert loaded == TrainConfig(**values)
+    assert {k: v for k, v in loaded.to_dict().items() if k in values} == values
+    assert loaded.to_json() == path.read_text()
 
 
 def test_a_config_file_with_an_unknown_field_is_an_error(tmp_path):
@@ -472,7 +485,7 @@ def test_plot_before_first_evaluation(finished_run, tmp_path, capsys):
     config_only, empty = tmp_path / "config-only", tmp_path / "empty"
     for folder in (config_only, empty):
         folder.mkdir()
-        cfg.save(folder / "config.json")
+        save_config(cfg, folder / "config.json")
     (empty / "evaluations.jsonl").touch()
     (empty / "metrics.jsonl").touch()
     (empty / "checkpoints").mkdir()
@@ -560,9 +573,8 @@ def test_resume_edited_config(finished_run, tmp_path, capsys):
     records it in the run folder."""
     path, cfg, _ = finished_run
     run_dir = copy_run(path, tmp_path / "edited")
-    cfg.replace(test_seed=1, learning_rate=0.01, env_kwargs={"num_jobs": 12}).save(
-        run_dir / "config.json"
-    )
+    edited = cfg.replace(test_seed=1, learning_rate=0.01, env_kwargs={"num_jobs": 12})
+    save_config(edited, run_dir / "config.json")
     before = snapshot(run_dir)
     with no_compilation():
         assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
@@ -579,7 +591,7 @@ def test_resume_edited_config(finished_run, tmp_path, capsys):
 
     # seed: a field that defines the run, though no compiled program depends on it
     run_dir = copy_run(path, tmp_path / "allowed", drop_checkpoints=(6,))
-    cfg.replace(seed=5).save(run_dir / "config.json")
+    save_config(cfg.replace(seed=5), run_dir / "config.json")
     assert cli.main(["--resume", str(run_dir), "--progress", "none"]) == 2
     capsys.readouterr()
     args = ["--resume", str(run_dir), "--progress", "none", "--allow-config-change"]
