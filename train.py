@@ -535,65 +535,56 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
 
     from idb_jax import train
     from idb_jax.checkpoint import CheckpointMismatch
-    from idb_jax.loop import TrainingDiverged
+    from idb_jax.guards import TrainingDiverged
+    from idb_jax.loop import preflight
     from idb_jax.plot import compare_runs, comparison_folder, plot_run
     from idb_jax.progress import Progress
     from idb_jax.runs import (
         CONFIG_CHANGES,
         DiskFull,
         RunFolderInUse,
-        check_new_run_dir,
-        check_resume,
-        check_writable,
-        default_run_dir,
         describe_changes,
-        lock_run,
         read_sweep,
-        resume_changes,
         save_config,
         sweep_from_settings,
     )
     from idb_jax.sharding import maybe_initialize_distributed, plan
-    from idb_jax.sweep import check_sweep
-    from idb_jax.trainer import check_trainable
 
-    changes = {}
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
             print(f"config written to {save_config(cfg, run.save_config)}")
             return 0
         if run.resume is not None:
-            locks.enter_context(lock_run(run.resume))  # first: a second process stops here
-            sweep = sweep_from_settings(read_sweep(run.resume))
+            sweep = sweep_from_settings(read_sweep(run.resume))  # --resume takes the run's sweep
         else:
             sweep = parse_sweep(run.sweep)
-        check_sweep(cfg, sweep)  # the fields and values, before any work
-        env = cfg.make_env()  # and the environment's parameters, and its physics
-        check_trainable(cfg, env, env.default_params)  # a run that can learn something
         configs = {cfg.baseline: cfg} | compared_configs(cfg, run)
-        if run.resume is not None:
-            check_resume(run.resume, cfg.num_iterations)  # not fewer iterations than done
-            data = env.input_data(env.default_params)
-            changes = resume_changes(run.resume, cfg, data, run.allow_config_change)
-        # A new run's folder is created here, atomically (its own, among runs started at once).
-        run_dirs = {}
+        # train() checks its run itself (preflight), but a command checks every run it will
+        # train before the first one starts (--compare trains several), so that an error is
+        # one line with exit code 2 before any work, and no run folder is made for it.
+        checked = {}
         for baseline, c in configs.items():
-            if run.resume is not None:
-                run_dirs[baseline] = run.resume
-            elif run.run_dir is not None:
-                run_dirs[baseline] = run.run_dir / baseline if run.compare else run.run_dir
-                check_new_run_dir(run_dirs[baseline])  # never overwrite a run
-            else:
-                run_dirs[baseline] = default_run_dir(c, run.runs_root, sweep=bool(sweep))
-            check_writable(run_dirs[baseline])  # and its checkpoints/
-            if run.resume is None:
-                locks.enter_context(lock_run(run_dirs[baseline]))
+            run_dir = run.resume if run.resume is not None else run.run_dir
+            if run.run_dir is not None and run.compare:
+                run_dir = run.run_dir / baseline
+            checked[baseline] = locks.enter_context(
+                preflight(
+                    c,
+                    run_dir=run_dir,  # None: a new folder in runs_root
+                    resume=run.resume is not None,
+                    checkpoint_every=run.checkpoint_every,
+                    sweep=sweep,
+                    allow_config_change=run.allow_config_change,
+                    runs_root=run.runs_root,
+                )
+            )
     except (
         ValueError, FileNotFoundError, FileExistsError, PermissionError, RunFolderInUse, DiskFull
     ) as e:  # fmt: skip
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
+    changes = checked[cfg.baseline].changes
     if changes:
         print(
             f"resuming with a changed config (--allow-config-change): {describe_changes(changes)}"
@@ -608,20 +599,13 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
             print(f"devices: {plan(cfg, members=members).describe(members, cfg.num_inputs)}")
     results = {}
     for baseline, c in configs.items():
-        run_dir = run_dirs[baseline]
+        run_dir = checked[baseline].run_dir
         verb = "resuming" if run.resume else "run folder"
         print(f"{verb}: {run_dir}" + (f" ({baseline})" if run.compare else ""), flush=True)
         progress = Progress(c.num_iterations, run.progress)
         try:
             results[baseline] = train(
-                c,
-                progress_fn=progress,
-                run_dir=run_dir,
-                resume=run.resume is not None,
-                checkpoint_every=run.checkpoint_every,
-                tensorboard=run.tensorboard,
-                sweep=sweep,
-                allow_config_change=run.allow_config_change,
+                c, progress_fn=progress, tensorboard=run.tensorboard, checked=checked[baseline]
             )
         except (
             CheckpointMismatch,
@@ -647,13 +631,15 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         print(sweep_report(cfg, results[cfg.baseline]))
     else:
         num = np.asarray(results[cfg.baseline].evaluations["test_return"]).shape[-1]
+        env = checked[cfg.baseline].trainer.env
         test_set = env.describe_test_set(env.default_params, num)
         print(report(cfg, results, env.reward_description, test_set))
-    for run_dir in run_dirs.values():
+    run_dirs = [c.run_dir for c in checked.values()]
+    for run_dir in run_dirs:
         plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])
         print(f"run folder: {run_dir} (plots: {plots})")
     if run.compare:  # the baselines' test-reward curves in one figure, in a folder of its own
-        folders = list(run_dirs.values())
+        folders = run_dirs
         for path in compare_runs(folders, comparison_folder(folders)):
             print(f"comparison: {path}")
     return 0

@@ -139,7 +139,8 @@ class InputDrivenEnv(abc.ABC):
         """
 
     def input_feature_size(self, params: PyTree) -> int:
-        inputs = jax.eval_shape(lambda k: self.sample_inputs(k, params), jax.random.key(0))
+        # the key is made inside the traced function: a key made outside compiles its seeding
+        inputs = jax.eval_shape(lambda: self.sample_inputs(jax.random.key(0), params))
         shape = jax.eval_shape(lambda z: self.input_features(z, params), inputs).shape
         return int(shape[-1])
 

@@ -1,14 +1,10 @@
-"""The host loop of a run: ``train`` drives the compiled chunks of ``idb_jax.trainer``.
+"""The host loop of a run: ``train`` checks the run (``preflight``), then drives the compiled
+chunks of ``idb_jax.trainer``, ``eval_every`` iterations each.
 
-``train`` lays out the members (seeds, times the settings of a sweep: ``idb_jax.sweep``) and
-their placement on the devices (``idb_jax.sharding``), tests the heuristics once, then runs
-chunk after chunk of ``eval_every`` iterations, dispatching the next chunk before it logs,
-checkpoints and checks the last one, so the device never waits for the host. Between chunks it
-guards the run: a NaN or inf in a metric or a learned parameter stops it with
-``TrainingDiverged`` (``History`` holds what was measured up to then, and the run folder its
-last good checkpoint), and a policy gradient stuck at exactly zero warns with
-``PolicyStalledWarning``. It draws no figures: ``python -m idb_jax.plot RUN`` (or
-``train.py``, after each run) does.
+It lays out the members (seeds, times the settings of a sweep: ``idb_jax.sweep``) and their
+placement on the devices (``idb_jax.sharding``) and tests the heuristics once. Each next chunk
+is dispatched before the host logs, checkpoints and checks the last one (``idb_jax.guards``),
+so the device never waits for the host. Figures are drawn by ``python -m idb_jax.plot RUN``.
 """
 
 from __future__ import annotations
@@ -17,7 +13,7 @@ import contextlib
 import functools
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -28,76 +24,17 @@ import numpy as np
 from idb_jax import sharding
 from idb_jax.config import TrainConfig
 from idb_jax.evaluate import heuristic_test_returns
-from idb_jax.sweep import Sweep, check_sweep, make_sweep
-from idb_jax.trainer import STATE_PARTS, Trainer, TrainState, check_trainable
-
-
-class TrainingDiverged(FloatingPointError):
-    """A metric or a learned parameter became NaN or infinite."""
-
-
-class PolicyStalledWarning(RuntimeWarning):
-    """The policy gradient has been exactly zero for ``STALL_ITERATIONS`` iterations in a row:
-    the policy no longer learns (collapsed to a deterministic policy, or dead gradients)."""
-
-
-STALL_ITERATIONS = 5  # consecutive iterations of policy_stalled before the warning
-COLLAPSED_ENTROPY = 1e-3  # nats per step: below it (discrete actions), "collapsed"
-
-
-class StallTracker:
-    """Per member, how many iterations in a row (up to now) the metric ``policy_stalled``
-    was 1; ``warning()`` describes the worst member once that reaches ``STALL_ITERATIONS``."""
-
-    def __init__(self, members: int, discrete: bool, describe: Callable[[int], str]):
-        self.run = np.zeros(members, np.int64)
-        self.entropy = np.full(members, np.nan)
-        self.discrete, self.describe = discrete, describe
-        self.warned = False
-
-    def add(self, metrics: dict[str, np.ndarray]) -> None:
-        """``metrics``: ``[members, iterations]`` arrays of consecutive iterations."""
-        stalled = metrics.get("policy_stalled")
-        if stalled is None:
-            return
-        for i in range(stalled.shape[1]):
-            self.run = np.where(stalled[:, i] > 0, self.run + 1, 0)
-        if "entropy" in metrics:
-            self.entropy = metrics["entropy"][:, -1]
-
-    def warning(self) -> str | None:
-        if self.run.max(initial=0) < STALL_ITERATIONS:
-            return None
-        m = int(np.argmax(self.run))
-        count = int((self.run >= STALL_ITERATIONS).sum())
-        others = f" and {count - 1} other member(s)" if count > 1 else ""
-        collapsed = self.discrete and self.entropy[m] < COLLAPSED_ENTROPY
-        what = (
-            f"policy collapsed (entropy {self.entropy[m]:.2g})"
-            if collapsed
-            else "policy gradient vanished"
-        )
-        return (
-            f"{what}: the policy gradient has been exactly 0 for the last {int(self.run[m])} "
-            f"iterations ({self.describe(m)}{others}), so the policy no longer learns; lower "
-            f"the learning rate or raise the entropy bonus"
-        )
-
-
-_ENV_HINT = (
-    "The environment's observations or rewards are NaN or overflow float32 before any "
-    "learning: check env_kwargs (e.g. a size or scale near float32's limit) and the inputs"
+from idb_jax.guards import (
+    PolicyStalledWarning,
+    StallTracker,
+    TrainingDiverged,
+    env_hint,
+    finite_members,
+    first_bad,
 )
-
-
-def _env_hint(trainer: Trainer) -> str:
-    """``_ENV_HINT``, after the env's own reason for NaN rewards if it has one."""
-    cause = trainer.env.nan_reward_cause(trainer.env_params)
-    return (
-        _ENV_HINT
-        if cause is None
-        else f"Perhaps {cause}. Else: {_ENV_HINT[0].lower()}{_ENV_HINT[1:]}"
-    )
+from idb_jax.history import History, chunk_rows, evaluation_row, history_logs
+from idb_jax.sweep import check_sweep, make_sweep
+from idb_jax.trainer import STATE_PARTS, Trainer, TrainState, check_trainable
 
 
 class TrainResult(NamedTuple):
@@ -110,101 +47,92 @@ class TrainResult(NamedTuple):
     sweep: Any = None  # the Sweep whose members are the leading axis, when sweeping
 
 
-class History:
-    """What a run has measured so far, per seed: the per-iteration metrics and the test
-    returns of every evaluation. It is saved with each checkpoint, so a resumed run returns
-    the whole history."""
+class Preflight(NamedTuple):
+    """A run that passed ``preflight``: its arguments, checked, and what the checks found."""
 
-    def __init__(self, arrays: dict[str, np.ndarray] | None = None):
-        arrays = arrays or {}
-        self.metrics = {
-            k.removeprefix("metrics/"): [v] for k, v in arrays.items() if k.startswith("metrics/")
-        }
-        self.eval_iteration = [int(i) for i in arrays.get("eval_iteration", [])]
-        self.test_return = list(np.moveaxis(arrays["test_return"], 1, 0)) if arrays else []
-
-    @property
-    def iterations(self) -> int:
-        return self.eval_iteration[-1] if self.eval_iteration else 0
-
-    def add_metrics(self, metrics: dict[str, np.ndarray]) -> None:
-        for k, v in metrics.items():
-            self.metrics.setdefault(k, []).append(v)
-
-    def add_evaluation(self, iteration: int, test_return: np.ndarray) -> None:
-        self.eval_iteration.append(iteration)
-        self.test_return.append(test_return)
-
-    def metric_arrays(self, num_iterations: int) -> dict[str, np.ndarray]:
-        return {k: np.concatenate(v, 1)[:, :num_iterations] for k, v in self.metrics.items()}
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        out = {f"metrics/{k}": v for k, v in self.metric_arrays(self.iterations).items()}
-        out["eval_iteration"] = np.asarray(self.eval_iteration)
-        out["test_return"] = np.stack(self.test_return, axis=1)
-        return out
+    cfg: TrainConfig
+    trainer: Trainer  # of cfg, on one device (train places it on the devices)
+    run_dir: Path | None
+    resume: bool
+    checkpoint_every: int
+    sweep: dict[str, list[float]]
+    allow_config_change: bool
+    recorded: TrainConfig  # cfg as its run folder records it (the physics "auto" chose)
+    changes: dict[str, tuple[Any, Any]]  # what a resume changes (allow_config_change)
 
 
-def _first_bad(metrics: dict[str, np.ndarray], finite: dict[str, np.ndarray]) -> tuple | None:
-    """``(iteration offset in the chunk, seed, quantity)`` of the first non-finite value."""
-    bad = []
-    for name, values in metrics.items():
-        seeds, iters = np.nonzero(~np.isfinite(values))
-        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
-    for name, ok in finite.items():
-        seeds, iters = np.nonzero(~ok)
-        bad += [(int(i), int(s), name) for s, i in zip(seeds, iters, strict=True)]
-    return min(bad) if bad else None
+@contextlib.contextmanager
+def preflight(
+    cfg: TrainConfig,
+    trainer: Trainer | None = None,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
+    sweep: dict[str, Any] | None = None,
+    allow_config_change: bool = False,
+    runs_root: str | Path | None = None,
+) -> Iterator[Preflight]:
+    """Every check of a run before any work (nothing compiles): the arguments, the sweep, the
+    environment (``check_trainable``) and the run folder, which it holds locked for the block.
 
+    The arguments are ``train``'s. ``runs_root``, with no ``run_dir``: create a new run folder
+    there (``idb_jax.runs.default_run_dir``), once everything else passed. ``train`` runs this
+    itself; ``train.py`` runs it for every run of a command before the first one trains."""
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
+    if resume and run_dir is None:
+        raise ValueError("resume=True needs run_dir, the folder of the run to continue")
+    if resume and not Path(run_dir).is_dir():
+        what = "it is not a folder" if Path(run_dir).exists() else "that folder does not exist"
+        raise FileNotFoundError(f"cannot resume {run_dir}: {what}")
+    if resume and not (Path(run_dir) / "checkpoints").is_dir():
+        raise FileNotFoundError(
+            f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
+        )
+    sweep = check_sweep(cfg, sweep)
+    trainer = Trainer(cfg) if trainer is None else trainer  # envs.make checks the env's params
+    check_trainable(cfg, trainer.env, trainer.env_params)
+    # config.json records the physics backend that "auto" chose (a resume elsewhere then
+    # refuses "c" without a CPU instead of silently switching engines).
+    physics = getattr(trainer.env, "physics", None)
+    recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
+    if run_dir is None and runs_root is None:
+        yield Preflight(
+            cfg, trainer, None, resume, checkpoint_every, sweep, allow_config_change, recorded, {}
+        )
+        return
+    from idb_jax.runs import (
+        check_new_run_dir,
+        check_resume,
+        check_writable,
+        default_run_dir,
+        lock_run,
+        resume_changes,
+    )
 
-def _finite_members(tree: Any, members: int) -> np.ndarray:
-    """``[members]``: whether each member's floating-point values in ``tree`` (leaves with a
-    leading member axis, already on the host) are all finite."""
-    ok = np.ones(members, bool)
-    for leaf in jax.tree.leaves(tree):
-        value = np.asarray(leaf)
-        if np.issubdtype(value.dtype, np.inexact):
-            ok &= np.isfinite(value.reshape(members, -1)).all(1)
-    return ok
-
-
-def _chunk_rows(
-    metrics: dict[str, np.ndarray],
-    first: int,
-    env_steps: float,
-    num_iterations: int,
-    settings: int,
-) -> tuple[list[dict], float]:
-    """Per-iteration log rows (means over seeds) of a chunk that starts after ``first``
-    iterations and ``env_steps`` steps per seed; a sweep gets one row per iteration and
-    setting (a ``setting`` column indexes the run folder's sweep.json)."""
-    rows = []
-    length = min(next(iter(metrics.values())).shape[1], num_iterations - first)
-    grouped = {k: v.reshape(settings, -1, v.shape[1]) for k, v in metrics.items()}
-    for i in range(length):
-        env_steps += float(np.mean(metrics["env_steps"][:, i]))
-        for g in range(settings):
-            row = {"iteration": first + i + 1, "env_steps": env_steps}
-            if settings > 1:
-                row["setting"] = g
-            row.update(
-                {k: float(np.mean(v[g, :, i])) for k, v in grouped.items() if k != "env_steps"}
-            )
-            rows.append(row)
-    return rows, env_steps
-
-
-def _history_logs(history: History, settings: int) -> tuple[list[dict], list[dict]]:
-    """The metric rows and evaluation rows of everything ``history`` holds, as the run logged
-    them chunk by chunk (the same sums in the same order, so the same bytes)."""
-    metrics = history.metric_arrays(history.iterations)
-    rows = _chunk_rows(metrics, 0, 0.0, history.iterations, settings)[0] if metrics else []
-    env_steps = {r["iteration"]: r["env_steps"] for r in rows}
-    evaluations = [
-        _evaluation_row(i, env_steps.get(i, 0.0), test_return, settings)
-        for i, test_return in zip(history.eval_iteration, history.test_return, strict=True)
-    ]
-    return rows, evaluations
+    if resume:
+        run_dir = Path(run_dir)
+        with lock_run(run_dir):  # first: a second run of the folder stops here
+            check_resume(run_dir, cfg.num_iterations)  # never fewer iterations than done
+            check_writable(run_dir)  # and its checkpoints/
+            input_data = trainer.env.input_data(trainer.env_params)
+            changes = resume_changes(run_dir, recorded, input_data, allow_config_change)
+            yield Preflight(
+                cfg, trainer, run_dir, resume, checkpoint_every, sweep, allow_config_change,
+                recorded, changes,
+            )  # fmt: skip
+        return
+    if run_dir is None:  # a new folder, made atomically: this run's alone
+        run_dir = default_run_dir(cfg, runs_root, sweep=bool(sweep))
+    run_dir = Path(run_dir)
+    check_new_run_dir(run_dir)  # never overwrite a run
+    check_writable(run_dir)  # and its checkpoints/
+    with lock_run(run_dir):
+        check_new_run_dir(run_dir)  # again, under the lock: no other run can claim it meanwhile
+        yield Preflight(
+            cfg, trainer, run_dir, resume, checkpoint_every, sweep, allow_config_change,
+            recorded, {},
+        )  # fmt: skip
 
 
 def train(
@@ -218,6 +146,7 @@ def train(
     devices: list | None = None,
     sweep: dict[str, Any] | None = None,
     allow_config_change: bool = False,
+    checked: Preflight | None = None,
 ) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds in one program.
 
@@ -245,83 +174,57 @@ def train(
     (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
     spread the seeds (or the input sequences) over these devices (default: all;
     ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say);
-    train runs ``trainer.with_placement(plan)`` for the devices' plan, which is the trainer
-    itself on one device. A NaN or inf in a metric or a parameter stops the run with
+    train runs ``trainer.with_placement(placement)`` for the devices' placement, which is the
+    trainer itself on one device. Every check comes first, before any work (``preflight``);
+    ``checked``: the ``preflight`` of this run, made already, whose arguments are then the
+    run's (give it instead of trainer, run_dir, resume, checkpoint_every, sweep and
+    allow_config_change). A NaN or inf in a metric or a parameter stops the run with
     ``TrainingDiverged``, naming the iteration and the quantity; the run folder keeps the last
     good checkpoint. A full disk stops it with ``idb_jax.runs.DiskFull``, which names the
     intact checkpoint a resume continues from once space is free. No figures are drawn:
     ``idb_jax.plot.plot_run(run_dir)`` draws the learning curve of the folder.
     """
-    if checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every must be >= 1 (chunks), got {checkpoint_every}")
-    if resume and run_dir is None:
-        raise ValueError("resume=True needs run_dir, the folder of the run to continue")
-    if resume and not Path(run_dir).is_dir():
-        what = "it is not a folder" if Path(run_dir).exists() else "that folder does not exist"
-        raise FileNotFoundError(f"cannot resume {run_dir}: {what}")
-    if resume and not (Path(run_dir) / "checkpoints").is_dir():
-        raise FileNotFoundError(
-            f"cannot resume {run_dir}: it has no checkpoints/ folder (is it a run folder?)"
-        )
-    check_sweep(cfg, sweep)  # before any JAX work
-    if resume:
-        from idb_jax.runs import check_resume
+    with contextlib.ExitStack() as stack:
+        if checked is None:
+            checked = stack.enter_context(
+                preflight(
+                    cfg, trainer, run_dir, resume, checkpoint_every, sweep, allow_config_change
+                )
+            )
+        elif checked.cfg != cfg or (
+            (trainer, run_dir, resume, checkpoint_every, sweep, allow_config_change)
+            != (None, None, False, 1, None, False)
+        ):
+            raise ValueError(
+                "train(cfg, checked=...) runs the run that preflight checked: cfg must be its "
+                "config, and the run's other arguments are preflight's"
+            )
+        if checked.run_dir is None:
+            return _run(checked, progress_fn, tensorboard, devices)
+        from idb_jax.runs import DiskFull, disk_full, is_disk_full, quiet_disk_full_logs
 
-        check_resume(Path(run_dir), cfg.num_iterations)  # never fewer iterations than done
-    elif run_dir is not None:
-        from idb_jax.runs import check_new_run_dir
-
-        check_new_run_dir(Path(run_dir))  # before anything touches it (again under the lock)
-    start_time = time.perf_counter()
-    members = make_sweep(cfg, sweep)
-    placement = sharding.plan(cfg, devices, members.size)
-    # A new trainer checks the environment's parameters here.
-    trainer = Trainer(cfg, placement) if trainer is None else trainer.with_placement(placement)
-    check_trainable(cfg, trainer.env, trainer.env_params)  # before the program compiles
-    if run_dir is None:
-        return _train(
-            cfg, trainer, placement, members, start_time, progress_fn, run_dir, resume,
-            checkpoint_every, tensorboard, allow_config_change, bool(sweep),
-        )  # fmt: skip
-    from idb_jax.runs import (
-        DiskFull,
-        check_writable,
-        disk_full,
-        is_disk_full,
-        lock_run,
-        quiet_disk_full_logs,
-    )
-
-    run_dir = Path(run_dir)
-    check_writable(run_dir)  # and its checkpoints/, before the program compiles
-    quiet_disk_full_logs()  # a full disk is one DiskFull below, not orbax's dozens of logs
-    try:
-        with lock_run(run_dir):
-            return _train(
-                cfg, trainer, placement, members, start_time, progress_fn, run_dir, resume,
-                checkpoint_every, tensorboard, allow_config_change, bool(sweep),
-            )  # fmt: skip
-    except Exception as e:
-        if isinstance(e, DiskFull) or not is_disk_full(e):
-            raise
-        raise disk_full(run_dir, e) from e
+        quiet_disk_full_logs()  # a full disk is one DiskFull below, not orbax's dozens of logs
+        try:
+            return _run(checked, progress_fn, tensorboard, devices)
+        except Exception as e:
+            if isinstance(e, DiskFull) or not is_disk_full(e):
+                raise
+            raise disk_full(checked.run_dir, e) from e
 
 
-def _train(
-    cfg: TrainConfig,
-    trainer: Trainer,
-    placement: sharding.Plan,
-    members: Sweep,
-    start_time: float,
+def _run(
+    checked: Preflight,
     progress_fn: Callable[[int, dict[str, Any]], None] | None,
-    run_dir: Path | None,
-    resume: bool,
-    checkpoint_every: int,
     tensorboard: bool,
-    allow_config_change: bool,
-    swept: bool,
+    devices: list | None,
 ) -> TrainResult:
-    """``train``'s run, its arguments checked and its run folder (if any) locked."""
+    """``train``'s run, checked (and its run folder, if any, locked)."""
+    cfg, run_dir, resume = checked.cfg, checked.run_dir, checked.resume
+    checkpoint_every, swept = checked.checkpoint_every, bool(checked.sweep)
+    start_time = time.perf_counter()
+    members = make_sweep(cfg, checked.sweep)
+    placement = sharding.plan(cfg, devices, members.size)
+    trainer = checked.trainer.with_placement(placement)
     setup_seconds: dict[str, float] = {}
     announce = getattr(progress_fn, "starting", None)
 
@@ -346,22 +249,12 @@ def _train(
     fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
 
     writer = checkpoints = record = None
-    changes: dict[str, tuple[Any, Any]] = {}
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
-        from idb_jax.runs import RunWriter, check_new_run_dir, resume_changes, run_record
+        from idb_jax.runs import RunWriter, run_record
 
-        # config.json records the physics backend that "auto" chose (a resume elsewhere then
-        # refuses "c" without a CPU instead of silently switching engines).
-        physics = getattr(trainer.env, "physics", None)
-        recorded = cfg.replace(physics=physics) if cfg.physics == "auto" and physics else cfg
-        input_data = trainer.env.input_data(trainer.env_params)
-        if resume:  # under the lock: the checkpoint it reads cannot change meanwhile
-            changes = resume_changes(run_dir, recorded, input_data, allow_config_change)
-        else:  # again, under the lock: no other run can claim it meanwhile
-            check_new_run_dir(run_dir)
-        record = run_record(recorded, input_data)
-        writer = RunWriter(run_dir, recorded, tensorboard=tensorboard, sweep=members.settings)
+        record = run_record(checked.recorded, trainer.env.input_data(trainer.env_params))
+        writer = RunWriter(run_dir, checked.recorded, tensorboard, members.settings)
         checkpoints = Checkpointer(run_dir / "checkpoints")
 
     test_inputs = placement.replicate(trainer.test_inputs())
@@ -383,12 +276,12 @@ def _train(
         # policy) and the first test below are checked like every chunk, before anything is
         # written: a NaN at iteration 0 must not become the "last good" checkpoint.
         parts = fetch({k: getattr(state, k) for k in STATE_PARTS})
-        ok = {k: _finite_members(v, members.size)[:, None] for k, v in parts.items()}
-        bad = _first_bad({}, ok)
+        ok = {k: finite_members(v, members.size)[:, None] for k, v in parts.items()}
+        bad = first_bad({}, ok)
         if bad is not None:
             raise TrainingDiverged(
                 f"training diverged at iteration 0 ({which(bad[1])}), before any update: the "
-                f"initial {bad[2]} is NaN or infinite. {_env_hint(trainer)}"
+                f"initial {bad[2]} is NaN or infinite. {env_hint(trainer)}"
             )
     with phase(
         "compiling and running the heuristics' tests (one program each)", "heuristics' tests"
@@ -398,7 +291,7 @@ def _train(
         if not np.all(np.isfinite(returns)):
             raise TrainingDiverged(
                 f"the heuristic {name!r} scores NaN or infinite test returns on {cfg.env}, so "
-                f"the environment itself is not finite. {_env_hint(trainer)}"
+                f"the environment itself is not finite. {env_hint(trainer)}"
             )
 
     chunk = jax.jit(jax.vmap(lambda v, s, z: member(v).chunk(s, z), in_axes=(0, 0, None)))
@@ -409,23 +302,23 @@ def _train(
                 jax.vmap(lambda v, s, z: member(v).test_returns(s, z), in_axes=(0, 0, None))
             )(values, state, test_inputs)
             first_test = np.asarray(fetch(first_test))
-        ok = _finite_members(first_test, members.size)
+        ok = finite_members(first_test, members.size)
         if not ok.all():
             raise TrainingDiverged(
                 f"training diverged at iteration 0 ({which(int(np.argmin(ok)))}), before any "
                 f"update: the untrained policy's test return is NaN or infinite. "
-                f"{_env_hint(trainer)}"
+                f"{env_hint(trainer)}"
             )
         history.add_evaluation(0, first_test)
     env_steps = 0.0
     if writer is not None:
         if resume:
-            rows, evaluations = _history_logs(history, len(members.settings))
-            writer.start(heuristics, (history.iterations, rows, evaluations), changes)
+            rows, evaluations = history_logs(history, len(members.settings))
+            writer.start(heuristics, (history.iterations, rows, evaluations), checked.changes)
             env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
         else:
             writer.start(heuristics)
-            writer.log([], _evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
+            writer.log([], evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
             checkpoints.save(0, state, history.arrays(), record)
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
@@ -449,11 +342,11 @@ def _train(
             metrics, test_returns, finite = fetch((metrics, test_returns, finite))
             span = done - first
             finite = {k: v[:, :span] for k, v in finite.items()}
-            tested = _finite_members(test_returns, members.size)[:, None]  # after the chunk
+            tested = finite_members(test_returns, members.size)[:, None]  # after the chunk
             finite["test_return"] = np.concatenate(
                 [np.ones((members.size, span - 1), bool), tested], axis=1
             )
-            bad = _first_bad({k: v[:, :span] for k, v in metrics.items()}, finite)
+            bad = first_bad({k: v[:, :span] for k, v in metrics.items()}, finite)
             if bad is not None:
                 offset, index, quantity = bad
                 where = ""
@@ -476,10 +369,10 @@ def _train(
             if stalled is not None and not stalls.warned:
                 warnings.warn(stalled, PolicyStalledWarning, stacklevel=3)  # train()'s caller
                 stalls.warned = True
-            rows, env_steps = _chunk_rows(metrics, first, env_steps, total, len(members.settings))
+            rows, env_steps = chunk_rows(metrics, first, env_steps, total, len(members.settings))
             if writer is not None:
                 writer.log(
-                    rows, _evaluation_row(done, env_steps, test_returns, len(members.settings))
+                    rows, evaluation_row(done, env_steps, test_returns, len(members.settings))
                 )
                 if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
                     checkpoints.save(done, new_state, history.arrays(), record)
@@ -524,20 +417,3 @@ def _process_allgather(tree: Any) -> Any:
     from jax.experimental import multihost_utils
 
     return multihost_utils.process_allgather(tree, tiled=True)
-
-
-def _evaluation_row(
-    iteration: int, env_steps: float, test_returns: np.ndarray, settings: int = 1
-) -> dict:
-    """Mean test return of each member (seed, or setting x seed of a sweep), and over them."""
-    per_seed = np.asarray(test_returns).mean(-1)
-    row = {
-        "iteration": iteration,
-        "env_steps": env_steps,
-        "test_return_mean": float(per_seed.mean()),
-        "test_return_std": float(per_seed.std()),
-        "test_return_per_seed": per_seed.tolist(),
-    }
-    if settings > 1:
-        row["test_return_per_setting"] = per_seed.reshape(settings, -1).mean(1).tolist()
-    return row

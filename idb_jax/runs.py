@@ -465,7 +465,8 @@ def resume_changes(
 
 
 class RunWriter:
-    """Writes a run folder as training goes; ``tensorboard`` adds a TensorBoard log."""
+    """Writes a run folder as training goes (a folder ``loop.preflight`` checked and locked);
+    ``tensorboard`` adds a TensorBoard log."""
 
     def __init__(
         self,
@@ -477,7 +478,6 @@ class RunWriter:
         self.path = Path(path)
         self.cfg = cfg
         self.sweep = sweep if sweep and sweep != [{}] else None
-        check_writable(self.path)
         (self.path / "plots").mkdir(exist_ok=True)
         self.tb = None
         if tensorboard:

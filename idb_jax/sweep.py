@@ -68,9 +68,10 @@ def check_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None) -> dict[str, lis
     return out
 
 
-def make_sweep(cfg: TrainConfig, sweep: dict[str, Any] | None = None) -> Sweep:
-    """Lay out the members of a (checked) sweep: settings in ``itertools.product`` order."""
-    sweep = check_sweep(cfg, sweep)
+def make_sweep(cfg: TrainConfig, sweep: dict[str, list[float]] | None = None) -> Sweep:
+    """Lay out the members of a sweep (``check_sweep``'s, or a run folder's): settings in
+    ``itertools.product`` order."""
+    sweep = sweep or {}
     names = list(sweep)
     settings = [
         dict(zip(names, combo, strict=True)) for combo in itertools.product(*sweep.values())

@@ -53,7 +53,14 @@ LAYERS = [
     ("the compiled training step", ["idb_jax.trainer"]),
     (
         "host work on a Trainer: testing, run folders, checkpoints, progress",
-        ["idb_jax.evaluate", "idb_jax.runs", "idb_jax.checkpoint", "idb_jax.progress"],
+        [
+            "idb_jax.evaluate",
+            "idb_jax.runs",
+            "idb_jax.checkpoint",
+            "idb_jax.progress",
+            "idb_jax.guards",
+            "idb_jax.history",
+        ],
     ),
     ("the host loop of a run", ["idb_jax.loop"]),
     (

@@ -22,7 +22,7 @@ import train as cli
 from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch, NonFiniteCheckpoint
 from idb_jax.config import BASELINES, field_types
-from idb_jax.loop import TrainingDiverged
+from idb_jax.guards import TrainingDiverged
 from idb_jax.runs import check_writable, save_config
 from tests.conftest import TINY_ENVS, no_compilation, tiny_config
 

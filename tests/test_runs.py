@@ -21,7 +21,7 @@ import pytest
 import train as cli
 from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
-from idb_jax.loop import TrainingDiverged
+from idb_jax.guards import TrainingDiverged
 from idb_jax.plot import plot_run
 from idb_jax.runs import load_run, read_jsonl, save_config
 from tests.conftest import TINY_ENVS, no_compilation, snapshot, tiny_config

@@ -226,7 +226,7 @@ def test_collapsed_policy(collapsing):
     """The metric policy_stalled is 1 in every iteration whose policy gradient is exactly 0;
     once that has lasted STALL_ITERATIONS, the progress line says so, and a
     PolicyStalledWarning (once)."""
-    from idb_jax.loop import STALL_ITERATIONS, PolicyStalledWarning
+    from idb_jax.guards import STALL_ITERATIONS, PolicyStalledWarning
 
     _, result, lines, caught, _ = collapsing
     stalled, grad_norm = result.metrics["policy_stalled"], result.metrics["grad_norm"]
