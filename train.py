@@ -412,7 +412,7 @@ def parse(argv: list[str]) -> tuple[TrainConfig, RunOptions]:
     """Flags over a config file (or a resumed run's config) over the defaults; checks that
     the flags of a resume change nothing but ``RESUME_MAY_CHANGE`` (unless
     --allow-config-change)."""
-    from idb_jax.runs import RESUME_MAY_CHANGE, config_changes, describe_changes
+    from idb_jax.resume import RESUME_MAY_CHANGE, config_changes, describe_changes
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config", type=Path)
@@ -539,11 +539,11 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     from idb_jax.loop import preflight
     from idb_jax.plot import compare_runs, comparison_folder, plot_run
     from idb_jax.progress import Progress
+    from idb_jax.resume import describe_changes
     from idb_jax.runs import (
         CONFIG_CHANGES,
         DiskFull,
         RunFolderInUse,
-        describe_changes,
         read_sweep,
         save_config,
         sweep_from_settings,

@@ -33,7 +33,7 @@ import envs.heuristics
 from envs.abr.sessions import SESSION_COLUMNS, session_stats
 from idb_jax import Trainer
 from idb_jax.plot import restore_members
-from idb_jax.runs import load_run
+from idb_jax.run_logs import load_run
 
 
 def heuristic_sessions(trainer: Trainer, heuristic, test_inputs) -> dict[str, np.ndarray]:

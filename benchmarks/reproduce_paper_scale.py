@@ -34,7 +34,7 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 from idb_jax.figures import learning_curves
-from idb_jax.runs import load_run
+from idb_jax.run_logs import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,7 @@ traced abstractly), so a checkpoint from another config is detected leaf by leaf
 writes each step into a temporary folder and renames it when complete, so a crash mid-write
 leaves the previous checkpoint as the latest one. Each checkpoint also records, as JSON metadata
 (``record``), the run that wrote it: its config and the fingerprints of its input data, which
-a resume is checked against (``idb_jax.runs.check_resume``). A checkpoint whose files were
+a resume is checked against (``idb_jax.resume.check_resume``). A checkpoint whose files were
 truncated or corrupted since is refused with ``DamagedCheckpoint``, which names the intact
 checkpoints left and how to resume from the latest of them.
 """

@@ -101,14 +101,8 @@ def preflight(
             cfg, trainer, None, resume, checkpoint_every, sweep, allow_config_change, recorded, {}
         )
         return
-    from idb_jax.runs import (
-        check_new_run_dir,
-        check_resume,
-        check_writable,
-        default_run_dir,
-        lock_run,
-        resume_changes,
-    )
+    from idb_jax.resume import check_resume, resume_changes
+    from idb_jax.runs import check_new_run_dir, check_writable, default_run_dir, lock_run
 
     if resume:
         run_dir = Path(run_dir)
@@ -169,7 +163,7 @@ def train(
     checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
     checkpoint's history where they are damaged). A resume with a config (or input data) other
     than the checkpoint's is refused unless ``allow_config_change`` (the changes are then
-    recorded in the run folder; ``idb_jax.runs.resume_changes``); without ``resume``,
+    recorded in the run folder; ``idb_jax.resume.resume_changes``); without ``resume``,
     ``run_dir`` must not hold a run. The run holds the folder's lock while it runs
     (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
     spread the seeds (or the input sequences) over these devices (default: all;
@@ -251,7 +245,8 @@ def _run(
     writer = checkpoints = record = None
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
-        from idb_jax.runs import RunWriter, run_record
+        from idb_jax.resume import run_record
+        from idb_jax.run_logs import RunWriter
 
         record = run_record(checked.recorded, trainer.env.input_data(trainer.env_params))
         writer = RunWriter(run_dir, checked.recorded, tensorboard, members.settings)

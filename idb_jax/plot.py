@@ -35,7 +35,8 @@ import numpy as np
 
 import envs
 from idb_jax import figures
-from idb_jax.runs import CONFIG, EVALUATIONS, load_run
+from idb_jax.run_logs import load_run
+from idb_jax.runs import CONFIG, EVALUATIONS
 
 
 class NothingToPlot(ValueError):

@@ -22,16 +22,15 @@ checkpoint's history, so they never hold iterations the train state does not, an
 does not match that history (a damaged line, say) is kept beside it as ``NAME.damaged``
 before it is rebuilt. A new run never writes into a folder that holds a run, and one process
 at a time writes a run folder. A full disk stops a run with one ``DiskFull`` error that says
-what is safe and how to go on.
+what is safe and how to go on. This module makes, checks and locks the folder;
+``idb_jax.run_logs`` writes and reads its logs, ``idb_jax.resume`` checks a resume.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import errno
 import fcntl
-import io
 import itertools
 import json
 import logging
@@ -41,14 +40,11 @@ import sys
 import tempfile
 import threading
 import time
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from idb_jax.config import TrainConfig, migrated
+from idb_jax.config import TrainConfig
 
 CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "config.json",
@@ -59,20 +55,6 @@ CONFIG, METRICS, METRICS_CSV, EVALUATIONS, HEURISTICS, SWEEP = (
     "sweep.json",
 )
 CONFIG_CHANGES, LOCK = "config_changes.jsonl", ".lock"
-
-RESUME_MAY_CHANGE = (
-    "num_iterations",
-    "physics_threads",
-    "unroll",
-    "early_exit",
-    "trpo_chunk_steps",
-)
-"""The fields a resume may change without ``allow_config_change``: ``num_iterations`` extends
-the run (never below what is done), and the others set only how fast it runs (the C physics'
-host threads, the rollout loop's unroll, stopping a batch once its episodes ended, TRPO's
-passes over the valid steps alone), never what it computes (beyond floating-point order).
-Every other field defines the experiment (``physics`` among them: it chooses the
-simulator)."""
 
 
 def write_atomic(path: Path, text: str) -> Path:
@@ -98,11 +80,6 @@ def write_atomic(path: Path, text: str) -> Path:
 def save_config(cfg: TrainConfig, path: str | Path) -> Path:
     """Write ``cfg`` to the config file ``path`` (``TrainConfig.load`` reads it), atomically."""
     return write_atomic(Path(path), cfg.to_json())
-
-
-class DamagedLogWarning(UserWarning):
-    """A log line is damaged (not a complete JSON row): it is skipped, or, on resume, the log
-    is rebuilt from the checkpoint and the damaged file kept beside it."""
 
 
 class RunFolderInUse(RuntimeError):
@@ -179,11 +156,6 @@ def quiet_disk_full_logs() -> None:
 
     hook._drops_late_wakeups = True
     sys.unraisablehook = hook
-
-
-def _first_line(error: BaseException, most: int = 160) -> str:
-    line = (str(error).strip().splitlines() or [type(error).__name__])[0]
-    return line if len(line) <= most else line[:most] + "..."
 
 
 def disk_full(run_dir: Path, error: BaseException) -> DiskFull:
@@ -357,293 +329,6 @@ def check_writable(path: Path) -> None:
             raise _unwritable(folder, which, e) from None
 
 
-def run_record(cfg: TrainConfig, input_data: dict[str, Any]) -> dict[str, Any]:
-    """What each checkpoint records of the run that wrote it (``Checkpointer.save``): the
-    config (the physics backend resolved) and the fingerprints of the environment's input
-    data (``InputDrivenEnv.input_data``)."""
-    return {"config": cfg.to_dict(), "input_data": input_data}
-
-
-def config_changes(before: dict[str, Any], after: TrainConfig) -> dict[str, tuple[Any, Any]]:
-    """``{field: (before, after)}`` for the fields a resume must not change silently (all
-    but ``RESUME_MAY_CHANGE``); ``before`` is ``TrainConfig.to_dict`` of a config, as JSON
-    gives it back (a field it lacks, added by a later version, counts as its default; an
-    older version's fields count as ``TrainConfig.from_dict`` reads them, ``migrated``)."""
-    new, defaults = after.to_dict(), TrainConfig().to_dict()
-    before = migrated(before)
-    old = {k: before.get(k, defaults[k]) for k in new}
-    return {k: (old[k], new[k]) for k in new if old[k] != new[k] and k not in RESUME_MAY_CHANGE}
-
-
-def describe_changes(changes: dict[str, tuple[Any, Any]]) -> str:
-    return ", ".join(f"{k} ({a!r} -> {b!r})" for k, (a, b) in changes.items())
-
-
-def check_resume(path: Path, num_iterations: int) -> int:
-    """The iterations the run in ``path`` has done (its latest checkpoint, which ``--resume``
-    continues from). A resume may keep ``num_iterations`` or raise it (to extend a finished
-    run), never lower it below what is done: config.json would then contradict the logs."""
-    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
-
-    checkpoints = Checkpointer(path / "checkpoints")
-    try:
-        done = checkpoints.latest()
-    finally:
-        checkpoints.close()
-    if done is None:
-        raise FileNotFoundError(
-            f"cannot resume {path}: its checkpoints/ holds no checkpoint (the run stopped before "
-            f"its first one); start it again in another folder, e.g. python train.py --config "
-            f"{path / CONFIG}"
-        )
-    if num_iterations < done:
-        raise ValueError(
-            f"cannot resume {path} with num_iterations={num_iterations}: it has done {done} "
-            f"iterations (its latest checkpoint); give --num-iterations {done} or more (more "
-            f"extends the run), or start a new run"
-        )
-    return done
-
-
-def resume_changes(
-    path: Path,
-    cfg: TrainConfig,
-    input_data: dict[str, Any],
-    allow_config_change: bool = False,
-) -> dict[str, tuple[Any, Any]]:
-    """What resuming the run in ``path`` with ``cfg`` and ``input_data`` (the environment's,
-    ``InputDrivenEnv.input_data``) changes of what its latest checkpoint recorded: ``{field:
-    (before, after)}``, and ``{"input_data.NAME": (before, after)}`` for input data whose
-    fingerprint changed (a trace folder edited since, or a relative path that now names
-    another folder).
-
-    Any such change, made by a flag or by editing config.json, is refused with a
-    ``ValueError`` unless ``allow_config_change``: a resume continues the same experiment, and
-    only ``RESUME_MAY_CHANGE`` may differ. A checkpoint of a version that recorded nothing is
-    checked against config.json."""
-    from idb_jax.checkpoint import Checkpointer  # orbax: no compiled work
-
-    checkpoints = Checkpointer(path / "checkpoints")
-    try:
-        done, record = checkpoints.latest(), checkpoints.record()
-    finally:
-        checkpoints.close()
-    if record is not None:
-        before, source = record["config"], f"its checkpoint of iteration {done}"
-    elif (path / CONFIG).is_file():
-        before, source = json.loads((path / CONFIG).read_text()), CONFIG
-    else:
-        return {}
-    changes = config_changes(before, cfg)
-    changed = describe_changes(changes)
-    for name, now in input_data.items():
-        then = (record or {}).get("input_data", {}).get(name)
-        if then is None:
-            continue
-        if then["sha256"] != now["sha256"]:
-            changes[f"input_data.{name}"] = (then, now)
-            changed += (", " if changed else "") + (
-                f"the files of {name} ({then['path']}, sha256 {then['sha256'][:12]}...; now "
-                f"{now['path']}, sha256 {now['sha256'][:12]}...), on which the earlier "
-                f"iterations trained or tested"
-            )
-        elif then["path"] != now["path"]:
-            warnings.warn(
-                f"resuming {path}: {name} is now {now['path']} (it was {then['path']}); its "
-                f"files are the same (sha256 {now['sha256'][:12]}...), so the run goes on",
-                stacklevel=2,
-            )
-    if changes and not allow_config_change:
-        raise ValueError(
-            f"cannot resume {path}: it differs from what {source} recorded in {changed}. A "
-            f"resume continues the same experiment; only {', '.join(RESUME_MAY_CHANGE)} may "
-            f"change. Undo the change (in config.json, the flags or the data), start a new run, "
-            f"or pass --allow-config-change (in Python: train(..., allow_config_change=True)) "
-            f"to continue with it anyway, recorded in {path / CONFIG_CHANGES}"
-        )
-    return changes
-
-
-class RunWriter:
-    """Writes a run folder as training goes (a folder ``loop.preflight`` checked and locked);
-    ``tensorboard`` adds a TensorBoard log."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        cfg: TrainConfig,
-        tensorboard: bool = False,
-        sweep: list[dict[str, float]] | None = None,
-    ):
-        self.path = Path(path)
-        self.cfg = cfg
-        self.sweep = sweep if sweep and sweep != [{}] else None
-        (self.path / "plots").mkdir(exist_ok=True)
-        self.tb = None
-        if tensorboard:
-            try:
-                from tensorboardX import SummaryWriter
-            except ImportError:
-                raise ImportError(
-                    "TensorBoard logging needs tensorboardX: pip install -e '.[tensorboard]'"
-                ) from None
-            self.tb = SummaryWriter(str(self.path / "tensorboard"))
-        self._columns: list[str] | None = None
-
-    def start(
-        self,
-        heuristics: dict[str, np.ndarray],
-        resumed: tuple[int, list[dict[str, Any]], list[dict[str, Any]]] | None = None,
-        changes: dict[str, tuple[Any, Any]] | None = None,
-    ) -> None:
-        """A new run writes its config and heuristics. A resumed one, ``resumed=(iteration,
-        metric rows, evaluation rows)`` (the logs of its checkpoint's history, ``iteration``
-        iterations), rewrites its logs to those rows (``_restore_log``) and records the
-        ``changes`` to its config that ``--allow-config-change`` let through."""
-        if resumed is None:
-            save_config(self.cfg, self.path / CONFIG)
-            if self.sweep is not None:
-                write_atomic(self.path / SWEEP, json.dumps(self.sweep, indent=2) + "\n")
-        else:
-            if read_sweep(self.path) != self.sweep:
-                raise ValueError(
-                    f"{self.path} was run with sweep {read_sweep(self.path)}; resume it with "
-                    f"the same sweep, not {self.sweep}"
-                )
-            iteration, rows, evaluations = resumed
-            if changes:
-                change = {"iteration": iteration, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-                change["changes"] = {k: {"before": a, "after": b} for k, (a, b) in changes.items()}
-                with open(self.path / CONFIG_CHANGES, "a") as f:
-                    f.write(json.dumps(change) + "\n")
-            save_config(self.cfg, self.path / CONFIG)  # a resume may have raised num_iterations
-            self._columns = list(rows[0]) if rows else None
-            self._restore_log(METRICS, _jsonl(rows), iteration)
-            self._restore_log(METRICS_CSV, _csv(rows, self._columns) if rows else "", iteration)
-            self._restore_log(EVALUATIONS, _jsonl(evaluations), iteration)
-        scores = {
-            k: {"mean": float(v.mean()), "std": float(v.std())} for k, v in heuristics.items()
-        }
-        write_atomic(self.path / HEURISTICS, json.dumps(scores, indent=2) + "\n")
-
-    def _restore_log(self, name: str, text: str, iteration: int) -> None:
-        """Make the log ``name`` hold ``text``, what the checkpoint of ``iteration`` says it
-        held. A log that starts with it is cut back (its rows past the checkpoint are done
-        again); any other is damaged or was changed, and is kept as ``NAME.damaged`` (a
-        ``DamagedLogWarning`` says which line and where the copy is) before it is rebuilt."""
-        file, expected = self.path / name, text.encode()
-        current = file.read_bytes() if file.exists() else b""
-        if current.startswith(expected):
-            if current != expected:
-                write_atomic(file, text)
-            return
-        # A log that does not start with the text differs from it in some line (or lacks it).
-        old, new = current.split(b"\n"), expected.split(b"\n")
-        line = next(i for i, (a, b) in enumerate(zip(old, new, strict=False)) if a != b) + 1
-        damaged = name.endswith(".jsonl") and line in _scan_jsonl(file)[1]
-        if current:
-            kept = _free_name(self.path, f"{name}.damaged")
-            os.replace(file, kept)
-            where = f"the file as it was is kept as {kept}"
-        else:
-            where = "the file was missing or empty"
-        what = "is damaged (not a complete JSON row)" if damaged else "differs from it"
-        write_atomic(file, text)
-        warnings.warn(
-            f"{file}, line {line} {what}: rebuilt the log from the checkpoint of iteration "
-            f"{iteration}, which holds the history of every row up to it; {where}",
-            DamagedLogWarning,
-            stacklevel=3,
-        )
-
-    def log(self, rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
-        """Append one chunk: its per-iteration ``rows`` and the evaluation that ends it."""
-        with open(self.path / METRICS, "a") as f:
-            f.writelines(json.dumps(r) + "\n" for r in rows)
-        if rows:
-            new = self._columns is None
-            self._columns = self._columns or list(rows[0])
-            text = _csv(rows, self._columns)
-            with open(self.path / METRICS_CSV, "a") as f:
-                f.write(text if new else text.split("\n", 1)[1])
-        with open(self.path / EVALUATIONS, "a") as f:
-            f.write(json.dumps(evaluation) + "\n")
-        if self.tb is not None:
-            for r in rows:
-                tag = f"/setting{r['setting']}" if "setting" in r else ""
-                for k, v in r.items():
-                    if k not in ("iteration", "env_steps", "setting"):
-                        self.tb.add_scalar(f"train/{k}{tag}", v, r["env_steps"])
-            self.tb.add_scalar(
-                "test/return", evaluation["test_return_mean"], evaluation["env_steps"]
-            )
-            self.tb.flush()
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-
-
-def _free_name(folder: Path, name: str) -> Path:
-    """``folder / name``, or with the first free suffix ``-2``, ``-3``, ...: never an existing
-    file, which may be an earlier copy of a damaged log."""
-    for suffix in itertools.chain([""], (f"-{i}" for i in itertools.count(2))):
-        if not (folder / f"{name}{suffix}").exists():
-            return folder / f"{name}{suffix}"
-    raise AssertionError("unreachable: the suffixes never end")
-
-
-def _jsonl(rows: list[dict[str, Any]]) -> str:
-    return "".join(json.dumps(r) + "\n" for r in rows)
-
-
-def _csv(rows: list[dict[str, Any]], columns: list[str]) -> str:
-    out = io.StringIO()
-    # A run resumed from an older version keeps its columns (a metric added since is in the
-    # JSON lines only).
-    writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    return out.getvalue()
-
-
-def _scan_jsonl(path: Path) -> tuple[list[dict[str, Any]], list[int]]:
-    """The rows of a JSON-lines log and the numbers of its damaged lines: complete lines that
-    are no JSON row (an object with an iteration). A last line without its newline is neither:
-    a crash tore it, or it is being written."""
-    if not path.exists():
-        return [], []
-    rows, damaged = [], []
-    *lines, _torn = path.read_bytes().split(b"\n")
-    for number, line in enumerate(lines, start=1):
-        try:
-            row = json.loads(line)
-        except ValueError:  # not JSON, or not text
-            row = None
-        if isinstance(row, dict) and "iteration" in row:
-            rows.append(row)
-        else:
-            damaged.append(number)
-    return rows, damaged
-
-
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The rows of a JSON-lines log. A damaged line is skipped with a ``DamagedLogWarning``
-    naming the file and the line (every other row is kept); a last line torn by a crash is
-    dropped."""
-    rows, damaged = _scan_jsonl(path)
-    if damaged:
-        lines = ", ".join(map(str, damaged))
-        warnings.warn(
-            f"{path}, line{'s' if len(damaged) > 1 else ''} {lines}: damaged (not a complete "
-            f"JSON row), skipped; the other {len(rows)} rows are read. python train.py "
-            f"--resume {path.parent} rebuilds the log from the run's latest checkpoint",
-            DamagedLogWarning,
-            stacklevel=2,
-        )
-    return rows
-
-
 def read_sweep(path: Path) -> list[dict[str, float]] | None:
     file = Path(path) / SWEEP
     return json.loads(file.read_text()) if file.exists() else None
@@ -658,34 +343,3 @@ def sweep_from_settings(settings: list[dict[str, float]] | None) -> dict[str, li
             if v not in out.setdefault(k, []):
                 out[k].append(v)
     return out
-
-
-def load_run(path: str | Path) -> dict[str, Any]:
-    """A run folder's logs as arrays: ``config``, ``metrics`` (column -> [rows]),
-    ``evaluations`` (``iteration``, ``env_steps`` [E], ``test_return`` [members, E]),
-    ``heuristics`` (name -> mean test return) and ``sweep`` (settings, or None)."""
-    path = Path(path)
-    if not (path / CONFIG).is_file():
-        raise FileNotFoundError(f"{path} is not a run folder (it has no {CONFIG})")
-    cfg = TrainConfig.load(path / CONFIG)
-    rows = read_jsonl(path / METRICS)
-    metrics = {k: np.asarray([r[k] for r in rows]) for k in (rows[0] if rows else {})}
-    evals = read_jsonl(path / EVALUATIONS)
-    evaluations = {
-        "iteration": np.asarray([e["iteration"] for e in evals]),
-        "env_steps": np.asarray([e["env_steps"] for e in evals]),
-        "test_return": np.asarray([e["test_return_per_seed"] for e in evals]).T,
-    }
-    heuristics_file = path / HEURISTICS
-    heuristics = (
-        {k: v["mean"] for k, v in json.loads(heuristics_file.read_text()).items()}
-        if heuristics_file.exists()
-        else {}
-    )
-    return {
-        "config": cfg,
-        "metrics": metrics,
-        "evaluations": evaluations,
-        "heuristics": heuristics,
-        "sweep": read_sweep(path),
-    }

@@ -912,7 +912,8 @@ def test_config_files_of_older_versions_keep_their_test_sessions(tmp_path):
     sampled num_test_inputs sessions: loaded, it still does (and a resume sees no change);
     a config built now says per_trace, and keeps it through a save and a load."""
     from idb_jax import TrainConfig
-    from idb_jax.runs import config_changes, save_config
+    from idb_jax.resume import config_changes
+    from idb_jax.runs import save_config
 
     folder = str(tmp_path)
     old = {**TrainConfig(env="abr").to_dict(), "env_kwargs": {"test_trace_dir": folder}}
@@ -1102,7 +1103,8 @@ def test_relative_test_trace_dir(tmp_path, monkeypatch, capsys):
     cfg, _ = cli.parse(argv)
     assert cfg.env_kwargs["test_trace_dir"] == str((tmp_path / "a" / "traces").resolve())
     from idb_jax.checkpoint import Checkpointer
-    from idb_jax.runs import run_record, save_config
+    from idb_jax.resume import run_record
+    from idb_jax.runs import save_config
 
     # the run folder of this config at its first checkpoint, as train() writes it
     run_dir = tmp_path / "run"

@@ -56,6 +56,8 @@ LAYERS = [
         [
             "idb_jax.evaluate",
             "idb_jax.runs",
+            "idb_jax.run_logs",
+            "idb_jax.resume",
             "idb_jax.checkpoint",
             "idb_jax.progress",
             "idb_jax.guards",

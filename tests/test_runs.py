@@ -23,7 +23,8 @@ from idb_jax import TrainConfig, Trainer, train
 from idb_jax.checkpoint import Checkpointer, CheckpointMismatch
 from idb_jax.guards import TrainingDiverged
 from idb_jax.plot import plot_run
-from idb_jax.runs import load_run, read_jsonl, save_config
+from idb_jax.run_logs import load_run, read_jsonl
+from idb_jax.runs import save_config
 from tests.conftest import TINY_ENVS, no_compilation, snapshot, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -416,7 +417,7 @@ def test_disk_full(finished_run, tmp_path, capsys, caplog, monkeypatch, where):
     checkpoint (before: 26 tracebacks): one line says the disk is full, that the checkpoint of
     iteration 4 is intact and that --resume after freeing space continues byte for byte,
     which the resume then does (after the failed write of a log)."""
-    from idb_jax.runs import RunWriter
+    from idb_jax.run_logs import RunWriter
 
     path, cfg, _ = finished_run
     run_dir = copy_run(path, tmp_path / "r", drop_checkpoints=(6,))
