@@ -17,43 +17,11 @@ Pareto sizes with scale 100 and shape 1.5: load 300 / 55 / 6.0, about 0.91) and
 ``load_balance_2`` (the section-3 example: two servers of rate 1 and mean gap 300 / 1.8, load
 0.9).
 
-How the simulation stays exact and cheap. With FIFO and no preemption a job's completion time
-is fixed the moment it is assigned: ``c = a + (work_left + size) / rate``. So instead of keeping
-every queued job and popping completions event by event, ``step`` looks up (a search over the
-known arrival times) the interval ``m`` between two arrivals in which the new job will finish,
-and books it there: ``completions[m, server] += 1`` and ``partial[m] += c - a_m``. The reward of
-step ``j`` is then ``-((jobs_in_system - finishing_j) * gap_j + partial[j])``: jobs still
-running at the next arrival contribute the whole gap, the others their partial time. Each step
-costs O(num_servers + log num_jobs), independent of how many jobs are queued.
-
-The state need not grow with the episode. The bookings live in a calendar of ``window``
-intervals (default: the whole episode, ``num_jobs``, the fastest step and one that never
-overflows; ``window=512``, say, bounds the state for long episodes or huge batches, where it
-would outgrow the caches or the memory), a ring indexed by ``m % window`` whose rows are
-cleared once read; a
-job that will finish ``window`` or more arrivals ahead (a huge job, a long queue) is booked
-instead as a *far* booking in its server's FIFO ring of ``max_queue`` entries (default 256).
-An entry is ``(m, jobs, their summed completion - arrival_time[m])``: a far job that finishes
-in the same interval as its server's last entry joins that entry. FIFO without preemption
-keeps each ring in completion order, so its intervals strictly increase from its oldest entry,
-and at most one entry a server, its oldest, finishes in any interval: a step compares one
-interval per server with its own (no search, no loop) and adds the entries that finish now to
-the calendar's row, exactly as booked ones would be. Every job still in the system after the
-last arrival finishes in the last interval, so the last step needs nothing more. Episodes of at
-most ``window`` jobs need no far bookings (the calendar is the whole episode), so they carry no
-rings, and their step is the plain booking above. The one limit is ``max_queue``: a far job
-that would start a new entry in a ring already holding ``max_queue`` entries sets
-``overflow``, after which every reward of the episode is NaN (``info["queue_overflow"]``),
-never a wrong number, and ``train`` stops at the first NaN return naming ``max_queue``
-(``nan_reward_cause``); make the env with a larger ``max_queue`` (or ``window``), or with
-``window=num_jobs``, which never overflows (the whole-episode calendar: O(num_jobs) state, and
-the fastest step on long episodes, docs/RESULTS.md). The state takes about
-``window * (2 * K + 4) + 12 * K * max_queue`` bytes with K servers (counts take 4 bytes past
-32,767 jobs; ``benchmarks/env_throughput.py`` prints it).
-
-Times are never accumulated: work left is kept per server relative to now, with compensated
-sums, and every time is compared as a difference of arrival times (neighbouring absolute
-times, which float32 subtracts exactly); that keeps 100,000-job episodes accurate in float32.
+The step is exact in float32 and costs O(num_servers + log num_jobs) whatever the queues hold:
+a job's completion time is fixed when it is assigned (FIFO, no preemption), so it is booked in
+the interval between two arrivals in which it finishes, in a calendar of ``window`` intervals
+and, past it, in its server's ring of ``max_queue`` far bookings. docs/DESIGN.md derives the
+reward from the bookings and explains the calendar, the rings and the float32 arithmetic.
 """
 
 from __future__ import annotations
@@ -69,6 +37,7 @@ import numpy as np
 from flax import struct
 
 from envs.base import InputDrivenEnv
+from envs.load_balance_ops import fast_two_sum, finishing_interval, two_sum, wrap
 
 
 @struct.dataclass
@@ -130,7 +99,7 @@ class LoadBalanceParams:
     job_size_shape: jax.Array  # Pareto shape alpha (> 1 for a finite mean)
     num_servers: int = struct.field(pytree_node=False, default=10)
     num_jobs: int = struct.field(pytree_node=False, default=500)
-    # the calendar's intervals and each server's ring of far bookings (module docstring);
+    # the calendar's intervals and each server's ring of far bookings (docs/DESIGN.md);
     # make_params caps both at num_jobs, and max_queue is 0 when window == num_jobs
     window: int = struct.field(pytree_node=False, default=500)
     max_queue: int = struct.field(pytree_node=False, default=0)
@@ -151,7 +120,7 @@ class LoadBalanceState:
     """One episode's state. Its size does not grow with the episode: besides the input
     sequence (read only; ``job`` is the cursor into it) it holds a few numbers per server, a
     calendar of ``window`` intervals and, per server, a ring of ``max_queue`` far bookings
-    (module docstring)."""
+    (docs/DESIGN.md)."""
 
     inputs: Inputs
     job: jax.Array  # i32: index of the job arriving now, the decision at hand
@@ -314,10 +283,10 @@ class LoadBalance(InputDrivenEnv):
         # Work left is a running sum over the whole busy period of a server (tens of thousands
         # of steps behind a huge Pareto job); compensated (two-sum) updates keep its float32
         # rounding from accumulating.
-        work, error = _two_sum(state.work_left, jnp.where(chosen, size[j], 0.0))
+        work, error = two_sum(state.work_left, jnp.where(chosen, size[j], 0.0))
         error = state.work_error + error
         sojourn = jnp.sum(jnp.where(chosen, (work + error) / params.service_rates, 0.0))
-        m = _finishing_interval(arrival, j, sojourn, last_job)
+        m = finishing_interval(arrival, j, sojourn, last_job)
         excess = sojourn - (arrival[m] - now)  # completion - arrival[m]
 
         if w == params.num_jobs:  # the calendar holds the whole episode
@@ -342,9 +311,9 @@ class LoadBalance(InputDrivenEnv):
         running_through = jnp.sum(queue) - jnp.sum(finishing)  # 0 on the last step
         reward = jnp.where(overflow, jnp.nan, -(running_through * gap + partial_j))
 
-        work, served_error = _two_sum(work, -params.service_rates * gap)
+        work, served_error = two_sum(work, -params.service_rates * gap)
         idle = work + (error + served_error) <= 0.0
-        work, error = _fast_two_sum(work, error + served_error)
+        work, error = fast_two_sum(work, error + served_error)
         work, error = jnp.where(idle, 0.0, work), jnp.where(idle, 0.0, error)
         far, far_head, far_count, far_first, far_last = far_state
         new = LoadBalanceState(
@@ -388,7 +357,7 @@ class LoadBalance(InputDrivenEnv):
         completions = state.completions.at[row_before].set(0)
         partial = state.partial.at[row_before].set(0.0)
         near = m - j < w
-        row = _wrap(row_j + (m - j), w)
+        row = wrap(row_j + (m - j), w)
         completions = completions.at[jnp.where(near, row, w), server].add(
             live.astype(completions.dtype), mode="drop"
         )
@@ -403,7 +372,7 @@ class LoadBalance(InputDrivenEnv):
         due = (count > 0) & (first_m == j) & live
         late_jobs = jnp.where(due, first_n, 0)
         late_time = jnp.sum(jnp.where(due, first_x, 0.0))
-        head = _wrap(state.far_head + due, capacity)
+        head = wrap(state.far_head + due, capacity)
         count = count - due
         far_first = state.far_first
 
@@ -414,7 +383,7 @@ class LoadBalance(InputDrivenEnv):
         last = jnp.sum(jnp.where(chosen[:, None], state.far_last, 0), axis=0)
         merge = (count_s > 0) & (last[0] == m)
         full = (count_s == capacity) & ~merge
-        at = _wrap(jnp.sum(jnp.where(chosen, head, 0)) + count_s - merge, capacity)
+        at = wrap(jnp.sum(jnp.where(chosen, head, 0)) + count_s - merge, capacity)
         last_x = jax.lax.bitcast_convert_type(last[2], jnp.float32)
         x = jnp.where(merge, last_x + excess, excess)
         entry = jnp.stack(
@@ -502,91 +471,3 @@ class LoadBalance(InputDrivenEnv):
             f"make it with a larger max_queue, or without window (the default: the whole "
             f"episode's calendar, which never overflows) (env_kwargs)"
         )
-
-
-def _wrap(i: jax.Array, capacity: int) -> jax.Array:
-    """``i % capacity`` for ``-capacity <= i < 2 * capacity``, without a division."""
-    i = jnp.where(i >= capacity, i - capacity, i)
-    return jnp.where(i < 0, i + capacity, i)
-
-
-def _first_true(x: jax.Array) -> jax.Array:
-    """Index of the first True entry (``len(x)`` if none), by a plain reduction."""
-    return jnp.min(jnp.where(x, jnp.arange(x.shape[-1]), x.shape[-1]))
-
-
-def _two_sum(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``a + b`` and its exact rounding error (Knuth's TwoSum)."""
-    total = a + b
-    b_part = total - a
-    return total, (a - (total - b_part)) + (b - b_part)
-
-
-def _fast_two_sum(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Renormalize ``a + b`` (|a| >= |b|) into a leading part and a small remainder."""
-    total = a + b
-    return total, b - (total - a)
-
-
-def _finishing_interval(
-    arrival: jax.Array, job: jax.Array, sojourn: jax.Array, last_job: int
-) -> jax.Array:
-    """The first ``m >= job`` with ``arrival[m + 1] - arrival[job] >= sojourn``, else last_job.
-
-    Two static searches (no data-dependent loop), picked by the backend at trace time, since
-    they measure opposite ways: on the CPU a k-ary search (a few rounds, each comparing up to 32
-    arrival times in one wide gather) is twice as fast as a binary search, whose
-    ``log2(num_jobs)`` dependent single-element gathers vectorize badly; on a GPU, where the
-    step is memory-bound, the binary search reads fewer bytes and is 1.5x faster (H100
-    measurements in docs/RESULTS.md). Differences of absolute arrival times are formed before
-    comparing, which keeps the decision exact in float32 far into long episodes.
-    """
-    if jax.default_backend() == "cpu":
-        return _kary_search(arrival, job, sojourn, last_job)
-    return _binary_search(arrival, job, sojourn, last_job)
-
-
-def _binary_search(arrival, job, sojourn, last_job):
-    now = arrival[job]
-    lo, hi = job, jnp.int32(last_job)
-    for _ in range(max(1, math.ceil(math.log2(last_job + 1)))):
-        mid = (lo + hi) // 2
-        ends_by_then = arrival[jnp.minimum(mid + 1, last_job)] - now >= sojourn
-        ends_by_then = ends_by_then | (mid == last_job)
-        searching = lo < hi
-        hi = jnp.where(searching & ends_by_then, mid, hi)
-        lo = jnp.where(searching & ~ends_by_then, mid + 1, lo)
-    return lo
-
-
-def _kary_search(arrival, job, sojourn, last_job):
-    """``levels`` rounds of ``fanout`` comparisons, ``fanout ** levels >= num_jobs``: 2 rounds
-    of at most 23 for 500 jobs, 4 for 100,000."""
-    n = last_job + 1
-    levels = max(1, math.ceil(math.log(n, 32)))
-    fanout = max(2, math.ceil(n ** (1.0 / levels)))
-    while fanout**levels < n:
-        fanout += 1
-    now = arrival[job]
-    # ``start``: every arrival before it ends before the job does (or start == 0); the first
-    # arrival at or after the job's completion lies in [start, start + fanout ** (level + 1)].
-    start = jnp.int32(0)
-    for level in reversed(range(levels)):
-        stride = fanout**level
-        if level == levels - 1:  # the top round starts at 0: a static strided slice
-            index = stride * jnp.arange(fanout, dtype=jnp.int32)
-            times = arrival[jnp.minimum(index, last_job)]
-        elif level == 0 and fanout <= n:  # the last round: one contiguous window
-            first = jnp.minimum(start, n - fanout)
-            index = first + jnp.arange(fanout, dtype=jnp.int32)
-            times = jax.lax.dynamic_slice(arrival, (first,), (fanout,))
-        else:
-            index = start + stride * jnp.arange(fanout, dtype=jnp.int32)
-            times = arrival[jnp.minimum(index, last_job)]
-        before = (index >= start) & (index < n) & (times - now < sojourn)
-        below = jnp.sum(before, dtype=jnp.int32)
-        step = below if level == 0 else jnp.maximum(below - 1, 0)
-        start = start + stride * step
-    # ``start`` is now the first arrival the job does not finish before (n if none); the
-    # interval it finishes in ends there. Arrivals up to the job's own never count.
-    return jnp.clip(jnp.maximum(start, job + 1) - 1, job, last_job)

@@ -601,11 +601,11 @@ def test_validate_inputs_wrong_length(edge3):
 
 @pytest.mark.parametrize("num_jobs", [1, 2, 7, 33, 500, 1025])
 def test_binary_and_kary_finishing_interval_searches_agree(num_jobs):
-    from envs.load_balance import _binary_search, _kary_search
+    from envs.load_balance_ops import binary_search, kary_search
 
     rng = np.random.default_rng(num_jobs)
     arrival = jnp.asarray(np.cumsum(rng.exponential(1.0, num_jobs)) // 0.5 * 0.5, jnp.float32)
     jobs = jnp.asarray(rng.integers(0, num_jobs, 64), jnp.int32)
     sojourn = jnp.asarray(rng.choice([0.0, 0.5, 1.0, 3.0, 20.0, 1e4], 64), jnp.float32)
     search = lambda f: jax.vmap(lambda j, s: f(arrival, j, s, num_jobs - 1))(jobs, sojourn)
-    np.testing.assert_array_equal(search(_binary_search), search(_kary_search))
+    np.testing.assert_array_equal(search(binary_search), search(kary_search))
