@@ -21,16 +21,8 @@ folders, ``train_trace_dirs``, weighted); ``test_inputs`` gives the held-out one
 default with a ``test_trace_dir``), one session from the start of each test trace
 (``TEST_SESSIONS``).
 
-Dynamics (``env.py``, one step): the request waits ``link_rtt_s`` (80 ms) of trace time, then
-the chunk's bytes flow at ``bandwidth * packet_payload_portion`` (0.95); the download drains the
-buffer (rebuffering once it is empty), the chunk adds ``chunk_duration_s`` (4 s) to it, and a
-buffer above ``buffer_cap_s`` (40 s) makes the client wait, while the video plays and the trace
-clock runs, until it is back at the cap. The episode is a deterministic function of the input
-sequence and the actions (no delay noise).
-
-Reward (linear QoE, Pensieve section 5.1), per chunk, in Mbps: ``r_mbps - rebuffer_penalty *
-rebuffer_s - smoothness_penalty * |r_mbps - previous r_mbps|``, penalties 4.3 per second of
-rebuffering and 1 per Mbps of change, no change penalty on the first chunk.
+Dynamics and reward (linear QoE, Pensieve section 5.1), step by step: ``envs.abr.dynamics``.
+The episode is a deterministic function of the input sequence and the actions.
 
 Observation, ``f32[25]`` (Pensieve's state, flattened; entries before the first chunk are 0):
 
@@ -56,19 +48,7 @@ O(log trace length): ``clock.py``.
 """
 
 from envs.abr.clock import Link, TracePosition
-from envs.abr.env import (
-    ABR,
-    BITRATES_KBPS,
-    HISTORY_LEN,
-    INPUT_SOURCES,
-    MIN_DRAIN_QUANTUM_S,
-    MPC_WINDOW,
-    NUM_CHUNKS,
-    TEST_SESSIONS,
-    THROUGHPUT_MEMORY,
-    ABRParams,
-    ABRState,
-)
+from envs.abr.env import ABR
 from envs.abr.heuristics import (
     HEURISTICS,
     MPC_HORIZON,
@@ -87,6 +67,18 @@ from envs.abr.heuristics import (
     rate_based,
     robust_mpc,
     robust_mpc_throughput,
+)
+from envs.abr.params import (
+    BITRATES_KBPS,
+    HISTORY_LEN,
+    INPUT_SOURCES,
+    MIN_DRAIN_QUANTUM_S,
+    MPC_WINDOW,
+    NUM_CHUNKS,
+    TEST_SESSIONS,
+    THROUGHPUT_MEMORY,
+    ABRParams,
+    ABRState,
 )
 from envs.abr.synthetic import (
     Randomization,

@@ -1,32 +1,5 @@
-"""The ``abr`` environment: parameters, state and one step (the contract: ``envs.abr``).
-
-One step, for a chunk of ``b`` bytes at bitrate ``r`` (Pensieve's simulator, with the choices
-below):
-
-1. The request waits ``link_rtt_s`` (80 ms, Pensieve's ``LINK_RTT``) of trace time, during which
-   no payload flows; then the ``b`` bytes flow at ``bandwidth * packet_payload_portion`` (0.95,
-   Pensieve's ``PACKET_PAYLOAD_PORTION``). ``download_time = link_rtt_s + transfer time``.
-   Pensieve adds the RTT to the delay without moving its trace clock; here the trace clock is
-   the wall clock, so the RTT's time passes on the trace. Set ``link_rtt_s=0`` and
-   ``packet_payload_portion=1`` for the bare model, in which a chunk's download takes its
-   bytes over the bandwidth and nothing more.
-2. ``rebuffer = max(download_time - buffer, 0)``; ``buffer = max(buffer - download_time, 0) +
-   chunk_duration_s``.
-3. A buffer above ``buffer_cap_s`` (40 s) makes the client wait before its next request until
-   the buffer is back at the cap: ``sleep = buffer - buffer_cap_s``. The video plays on while
-   the client waits (``buffer -= sleep``, no rebuffering) and the trace clock advances by
-   ``sleep``: the bandwidth of that time goes unused. Pensieve waits in ticks of 0.5 s
-   (``DRAIN_BUFFER_SLEEP_TIME``), ``sleep = ceil(excess / 0.5) * 0.5``, leaving the buffer up to
-   0.5 s below the cap: ``drain_quantum_s=0.5`` does that. The default, 0, keeps the episode a
-   continuous function of the trace, so float32 rounding cannot flip a whole tick.
-4. Reward (linear QoE, Pensieve section 5.1): ``r_mbps - rebuffer_penalty * rebuffer -
-   smoothness_penalty * |r_mbps - previous r_mbps|``, with penalties 4.3 and 1 and no change
-   penalty on the first chunk.
-
-There is no multiplicative delay noise (Pensieve's training simulator draws one per chunk): the
-episode is a deterministic function of the input sequence and the actions, which is what input
-repeatability means. Where in the trace each download ends is ``envs.abr.clock``'s business.
-"""
+"""The ``abr`` environment: ``make_params``, the input traces, ``reset`` and ``step`` (the
+contract: ``envs.abr``; one step's dynamics and reward: ``envs.abr.dynamics``)."""
 
 from __future__ import annotations
 
@@ -34,18 +7,27 @@ import dataclasses
 import functools
 import math
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from envs.abr import clock
-from envs.abr.clock import Link, TracePosition
+from envs.abr.dynamics import transition
+from envs.abr.params import (
+    BITRATES_KBPS,
+    HISTORY_LEN,
+    INPUT_SOURCES,
+    MIN_DRAIN_QUANTUM_S,
+    NUM_CHUNKS,
+    TEST_SESSIONS,
+    THROUGHPUT_MEMORY,
+    ABRParams,
+    ABRState,
+)
 from envs.abr.synthetic import (
-    Randomization,
     SyntheticModel,
     check_randomization,
     fit_synthetic,
@@ -53,7 +35,6 @@ from envs.abr.synthetic import (
 )
 from envs.abr.traces import (
     BYTES_PER_MBIT,
-    MAX_TRACE_LEN,
     NORWAY_TRACE_DIR,
     Inputs,
     TraceFolder,
@@ -66,78 +47,6 @@ from envs.abr.traces import (
     trace_folder,
 )
 from envs.base import InputDrivenEnv, where_done
-
-BITRATES_KBPS = (300.0, 750.0, 1200.0, 1850.0, 2850.0, 4300.0)
-NUM_CHUNKS = 490
-MIN_DRAIN_QUANTUM_S = 1e-6  # smaller ticks overflow ceil(excess / tick) in float32
-HISTORY_LEN = 8  # chunks of throughput / download-time history in the observation
-# robustMPC's estimate at decision t uses chunks t-5..t-1 and its error bound the errors of the
-# last 5 estimates, so the state keeps the last 10 throughputs (the observation shows 8).
-MPC_WINDOW = 5
-THROUGHPUT_MEMORY = 2 * MPC_WINDOW
-
-
-@struct.dataclass
-class ABRParams:
-    """What ``make_params`` builds: the video, the client's and link's constants, the QoE
-    weights, and the trace banks.
-
-    The trace banks (``train_traces`` and ``test_traces``, batched ``Inputs`` padded to
-    ``max_trace_len``, 512 by default, about 0.3 MB for the Norway set) live here, so that
-    ``sample_inputs`` stays a pure function of ``(key, params)``, a jitted program takes the
-    bank as an argument rather than baking it in as a constant, and ``envs.make("abr",
-    trace_dir=...)`` changes the data with no change to the env object. Every ``Inputs`` of one
-    env has the same padded length, so inputs of any source batch and vmap together.
-    """
-
-    bitrates_kbps: jax.Array  # f32[num_bitrates], increasing
-    chunk_bytes: jax.Array  # f32[num_bitrates, num_chunks]
-    chunk_duration_s: jax.Array  # seconds of video per chunk
-    buffer_cap_s: jax.Array
-    drain_quantum_s: jax.Array  # the client waits in ticks of this long (0: exactly)
-    link_rtt_s: jax.Array
-    packet_payload_portion: jax.Array  # payload share of the link's bandwidth
-    rebuffer_penalty: jax.Array  # per second of rebuffering
-    smoothness_penalty: jax.Array  # per Mbps of bitrate change
-    train_traces: Inputs  # batched [num_train, max_trace_len], start 0
-    test_traces: Inputs  # batched [num_test, max_trace_len], start 0
-    synthetic: SyntheticModel
-    # log-probability of drawing each training trace (train_trace_weights); None: uniform
-    train_log_probs: jax.Array | None = None
-    num_chunks: int = struct.field(pytree_node=False, default=NUM_CHUNKS)
-    num_bitrates: int = struct.field(pytree_node=False, default=len(BITRATES_KBPS))
-    max_trace_len: int = struct.field(pytree_node=False, default=MAX_TRACE_LEN)
-    input_source: str = struct.field(pytree_node=False, default="train")
-    # with input_source "train": the share of training draws that are synthetic traces
-    synthetic_fraction: float = struct.field(pytree_node=False, default=0.0)
-    # the random changes of each synthetic trace (envs.abr.synthetic.Randomization)
-    randomization: Randomization = struct.field(pytree_node=False, default=Randomization())
-    test_sessions: str = struct.field(pytree_node=False, default="sample")  # TEST_SESSIONS
-    train_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
-    test_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
-    # (parameter, folder as given or "bundled: NAME", sha256 of its traces): ABR.input_data
-    trace_folders: tuple[tuple[str, str, str], ...] = struct.field(pytree_node=False, default=())
-
-    @property
-    def bitrates_mbps(self) -> jax.Array:
-        return self.bitrates_kbps / 1000.0
-
-
-@struct.dataclass
-class ABRState:
-    """The input trace, its ``Link`` and the trace clock, the buffer and the chunk history."""
-
-    inputs: Inputs
-    link: Link
-    start: TracePosition  # where the episode began
-    position: TracePosition  # the trace clock at the end of the last download
-    idle_s: jax.Array  # f32: trace time still to pass before the next request (the last wait)
-    chunk: jax.Array  # i32: the next chunk to download (= chunks downloaded)
-    buffer_s: jax.Array  # f32
-    last_bitrate: jax.Array  # i32: the last chunk's bitrate index (0 before the first)
-    throughput_mbps: jax.Array  # f32[THROUGHPUT_MEMORY]: the last chunks', most recent last
-    download_time_s: jax.Array  # f32[HISTORY_LEN]: likewise
-    done: jax.Array  # bool
 
 
 @functools.lru_cache(maxsize=8)
@@ -209,82 +118,8 @@ def _train_folders(
     return tuple(folders), tuple(weights)
 
 
-INPUT_SOURCES = ("train", "test", "synthetic")
-TEST_SESSIONS = ("per_trace", "sample")
-"""``test_sessions``: what ``ABR.test_inputs`` gives. ``"per_trace"``: one session per test
-trace, each from the trace's start (as many sessions as traces, whatever ``num``); the default
-with a ``test_trace_dir``. ``"sample"``: ``num`` draws of (test trace, uniform offset), with
-repeats; the default for the held-out Norway traces, and what a ``test_trace_dir`` gave
-before ``test_sessions`` existed."""
-
-
-class Transition(NamedTuple):
-    """What downloading one chunk does (``transition``)."""
-
-    position: TracePosition  # the trace clock where the download ended
-    sleep_s: jax.Array  # the wait before the next request (the buffer above the cap)
-    buffer_s: jax.Array  # after the download and the wait
-    rebuffer_s: jax.Array
-    download_time_s: jax.Array  # RTT included
-    throughput_mbps: jax.Array  # chunk bytes over the download time
-    reward: jax.Array
-
-
-def transition(
-    link: Link,
-    params: ABRParams,
-    position: TracePosition,
-    idle_s: jax.Array,
-    buffer_s: jax.Array,
-    chunk: jax.Array,
-    last_bitrate: jax.Array,
-    bitrate: jax.Array,
-) -> Transition:
-    """One step's dynamics and reward (this module's docstring, steps 1 to 4), from the trace
-    clock at the end of the last download, the wait still due (``idle_s``), the buffer, the
-    chunk index and the last bitrate. ``ABR.step`` steps through it, and so does the oracle MPC
-    (``heuristics.py``, which plans with the true future of the trace), in its two halves."""
-    start = request_start(link, params, position, idle_s)
-    return deliver(link, params, start, buffer_s, chunk, last_bitrate, bitrate)
-
-
-def request_start(
-    link: Link, params: ABRParams, position: TracePosition, idle_s: jax.Array
-) -> TracePosition:
-    """Where the chunk's payload starts to flow: the last step's wait and this request's RTT
-    are one stretch of idle trace time. It does not depend on the bitrate."""
-    return clock.idle(link, position, idle_s + params.link_rtt_s)
-
-
-def deliver(
-    link: Link,
-    params: ABRParams,
-    start: TracePosition,
-    buffer_s: jax.Array,
-    chunk: jax.Array,
-    last_bitrate: jax.Array,
-    bitrate: jax.Array,
-) -> Transition:
-    """The rest of ``transition`` from where ``request_start`` left the trace clock."""
-    nbytes = params.chunk_bytes[bitrate, jnp.minimum(chunk, params.num_chunks - 1)]
-    position, transfer = clock.download(link, start, nbytes)
-    download = params.link_rtt_s + transfer
-    rebuffer = jnp.maximum(download - buffer_s, 0.0)
-    buffer = jnp.maximum(buffer_s - download, 0.0) + params.chunk_duration_s
-    excess = jnp.maximum(buffer - params.buffer_cap_s, 0.0)
-    quantum = params.drain_quantum_s
-    sleep = jnp.where(
-        quantum > 0, jnp.ceil(excess / jnp.where(quantum > 0, quantum, 1.0)) * quantum, excess
-    )
-    mbps = params.bitrates_mbps
-    change = jnp.where(chunk > 0, jnp.abs(mbps[bitrate] - mbps[last_bitrate]), 0.0)
-    reward = mbps[bitrate] - params.rebuffer_penalty * rebuffer - params.smoothness_penalty * change
-    throughput = nbytes / BYTES_PER_MBIT / jnp.maximum(download, 1e-12)
-    return Transition(position, sleep, buffer - sleep, rebuffer, download, throughput, reward)
-
-
 class ABR(InputDrivenEnv):
-    """``abr``; the contract is ``envs.abr``'s docstring, one step this module's."""
+    """``abr``; the contract is ``envs.abr``'s docstring, one step ``envs.abr.dynamics``'."""
 
     discrete = True
     name = "abr"

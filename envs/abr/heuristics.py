@@ -19,7 +19,7 @@ the env state (buffer, throughput history), as Pensieve's baselines read their s
 =================  =============================================================================
 
 The MPCs share ``mpc_plan_values``/``mpc_choice`` (a constant throughput over the horizon); the
-oracle steps every plan through ``envs.abr.env.transition``, the env's own step.
+oracle steps every plan through ``envs.abr.dynamics.transition``, the env's own step.
 """
 
 from __future__ import annotations
@@ -31,14 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.abr.env import (
-    MPC_WINDOW,
-    THROUGHPUT_MEMORY,
-    ABRParams,
-    ABRState,
-    deliver,
-    request_start,
-)
+from envs.abr.dynamics import deliver, request_start
+from envs.abr.params import MPC_WINDOW, THROUGHPUT_MEMORY, ABRParams, ABRState
 from envs.abr.traces import BYTES_PER_MBIT
 
 MPC_HORIZON = 5  # the MPCs plan this many chunks ahead
@@ -247,7 +241,7 @@ bola = make_bola()
 def oracle_plan_values(state: ABRState, params: ABRParams, horizon: int = MPC_HORIZON) -> jax.Array:
     """The env's own QoE of every plan of ``bitrate_plans(num_bitrates, horizon)`` (lexicographic
     order) over the next ``horizon`` chunks, each chunk downloaded through the env's step
-    (``envs.abr.env.transition``) on the true trace from where the episode is: RTT, payload
+    (``envs.abr.dynamics.transition``) on the true trace from where the episode is: RTT, payload
     share, waits at the cap, outages, every rule of the env. Chunks past the end of the video
     count nothing.
 

@@ -1,7 +1,7 @@
 """What a policy does in each ABR session: the per-session table of QoE, bitrate, rebuffering
 and switches, from the actions and rewards of any rollout (``idb_jax.rollout.Trajectory``).
 
-The rebuffering time is read back from the reward, which is linear in it (``env.py``, step 4):
+The rebuffering time is read back from the reward, which is linear in it (``dynamics.py``, step 4):
 ``rebuffer_s = (r_mbps - smoothness_penalty * |change| - reward) / rebuffer_penalty``, exact
 up to float32 rounding (``tests/test_abr.py`` checks it against the step's ``info``).
 """
@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.abr.env import ABRParams
+from envs.abr.params import ABRParams
 
 SESSION_COLUMNS = ("qoe", "bitrate_kbps", "rebuffer_s", "switches")
 """The per-session quantities of ``session_stats``, in table order."""

@@ -31,7 +31,7 @@ uniformly or by the folders' weights, from a uniform offset; ``sample_from_bank`
 (the same from the test set) or ``"synthetic"`` (a fresh trace from a model fit to the training
 traces; ``envs.abr.synthetic``), for unlimited training inputs. ``ABR.test_traces(params)``
 gives the test set, ``ABR.test_inputs(key, params, num)`` the test sessions: ``num`` draws from
-it, or one session per trace (``test_sessions``, ``envs.abr.env.TEST_SESSIONS``).
+it, or one session per trace (``test_sessions``, ``envs.abr.params.TEST_SESSIONS``).
 """
 
 from __future__ import annotations
