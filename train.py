@@ -548,7 +548,7 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         save_config,
         sweep_from_settings,
     )
-    from idb_jax.sharding import maybe_initialize_distributed, plan
+    from idb_jax.sharding import maybe_initialize_distributed, placement
 
     try:
         cfg, run = parse(argv)
@@ -596,7 +596,7 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         members = cfg.num_seeds * math.prod(len(v) for v in sweep.values())
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            print(f"devices: {plan(cfg, members=members).describe(members, cfg.num_inputs)}")
+            print(f"devices: {placement(cfg, members=members).describe(members, cfg.num_inputs)}")
     results = {}
     for baseline, c in configs.items():
         run_dir = checked[baseline].run_dir

@@ -217,7 +217,7 @@ def _run(
     checkpoint_every, swept = checked.checkpoint_every, bool(checked.sweep)
     start_time = time.perf_counter()
     members = make_sweep(cfg, checked.sweep)
-    placement = sharding.plan(cfg, devices, members.size)
+    placement = sharding.placement(cfg, devices, members.size)
     trainer = checked.trainer.with_placement(placement)
     setup_seconds: dict[str, float] = {}
     announce = getattr(progress_fn, "starting", None)

@@ -7,15 +7,15 @@ The test rollouts (``rollout_test_inputs``) are one per test input, from the env
 parameters, a policy and one key alone.
 Episodes that end before ``T`` steps get ``mask = 0`` from then on. Without ``early_exit`` a
 ``lax.scan`` runs all ``T`` steps and an ended episode keeps stepping (reward 0). With it, the
-whole batch steps in chunks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
-``lax.while_loop``, which stops after the first chunk at whose end every episode of the batch
+whole batch steps in blocks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
+``lax.while_loop``, which stops after the first block at whose end every episode of the batch
 has ended; the masked steps hold zeros. Step ``t`` draws from the same key either way, so the
 valid steps are the same.
 
 The while loop runs over the batch, not per episode: a per-episode loop under ``vmap`` has a
 batched condition, and JAX then selects the whole carry, output buffers included, at every
-step (a copy of the batch's trajectories per step). Stepping in chunks also keeps that cost,
-which remains when the batch itself is vmapped (many seeds), to one select per chunk.
+step (a copy of the batch's trajectories per step). Stepping in blocks also keeps that cost,
+which remains when the batch itself is vmapped (many seeds), to one select per block.
 """
 
 from __future__ import annotations
@@ -69,22 +69,22 @@ def _vmap_leading(f: Callable, ndim: int) -> Callable:
 
 def _steps_until_all_ended(step, obs, state, step_keys, batch_ndim, unroll, check_every):
     """Step a batch of episodes (leading axes ``batch_ndim``; ``step_keys`` ``[*batch, T]``)
-    in chunks of ``check_every`` steps until every one has ended; ``Trajectory [*batch, T]``."""
+    in blocks of ``check_every`` steps until every one has ended; ``Trajectory [*batch, T]``."""
     num_steps = step_keys.shape[batch_ndim]
     size = max(1, min(check_every, num_steps))
-    num_chunks = -(-num_steps // size)
+    num_blocks = -(-num_steps // size)
     keys = jnp.moveaxis(step_keys, batch_ndim, 0)  # time-major: [T, *batch]
-    pad = num_chunks * size - num_steps  # steps past T: taken, then cut off below
+    pad = num_blocks * size - num_steps  # steps past T: taken, then cut off below
     keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-    keys = keys.reshape(num_chunks, size, *keys.shape[1:])
+    keys = keys.reshape(num_blocks, size, *keys.shape[1:])
     step_all = _vmap_leading(step, batch_ndim)
     carry = (obs, state, jnp.zeros(step_keys.shape[:batch_ndim], bool))
     shapes = jax.eval_shape(lambda: step_all(carry, keys[0, 0])[1])
-    buffers = jax.tree.map(lambda s: jnp.zeros((num_chunks, size, *s.shape), s.dtype), shapes)
+    buffers = jax.tree.map(lambda s: jnp.zeros((num_blocks, size, *s.shape), s.dtype), shapes)
 
     def running(loop):
         c, (_, _, done), _ = loop
-        return (c < num_chunks) & ~jnp.all(done)
+        return (c < num_blocks) & ~jnp.all(done)
 
     def advance(loop):
         c, carry, buffers = loop

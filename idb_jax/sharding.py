@@ -1,7 +1,7 @@
 """Spreading a run over every device: the seed axis, or else the input-sequence axis.
 
 A run's work has two batch axes: the seeds (independent programs, vmapped) and, inside each
-seed, the n input sequences x k rollouts. With D devices, ``plan`` shards the seed axis when
+seed, the n input sequences x k rollouts. With D devices, ``placement`` shards the seed axis when
 D divides ``num_seeds`` (no communication at all: each device trains its own seeds), else the
 n input sequences when D divides ``num_inputs`` (the rollouts split over devices; the
 updates' sums over the batch become cross-device reductions, placed by XLA), else it keeps
@@ -35,7 +35,7 @@ def maybe_initialize_distributed() -> bool:
 
 
 @dataclass(frozen=True)
-class Plan:
+class Placement:
     """Where a run's arrays live: ``axis`` is "seeds", "inputs" or None (one device)."""
 
     mesh: Mesh | None
@@ -73,29 +73,37 @@ class Plan:
 
     def constrain_inputs(self, inputs: Any) -> Any:
         """Inside the compiled step: split the n input sequences (and so their rollouts) over
-        the devices when the plan shards the input axis."""
+        the devices when the placement shards the input axis."""
         if self.axis != "inputs":
             return inputs
         return jax.lax.with_sharding_constraint(inputs, NamedSharding(self.mesh, P(AXIS)))
 
 
-def plan(cfg: TrainConfig, devices: list | None = None, members: int | None = None) -> Plan:
-    """``members``: the size of the leading (seed) axis, ``num_seeds`` times the number of
-    settings of a sweep (default: ``num_seeds``)."""
+def placement(
+    cfg: TrainConfig, devices: list | None = None, members: int | None = None
+) -> Placement:
+    """Where a run of ``cfg`` goes on ``devices`` (default: all). ``members``: the size of the
+    leading (seed) axis, ``num_seeds`` times the number of settings of a sweep (default:
+    ``num_seeds``)."""
     devices = jax.devices() if devices is None else list(devices)
     count = len(devices)
     members = cfg.num_seeds if members is None else members
     if count == 1:
-        return Plan(None, None)
+        return Placement(None, None)
     mesh = Mesh(np.asarray(devices), (AXIS,))
     if members % count == 0:
-        return Plan(mesh, "seeds")
+        return Placement(mesh, "seeds")
     if cfg.num_inputs % count == 0:
-        return Plan(mesh, "inputs")
+        return Placement(mesh, "inputs")
     warnings.warn(
         f"{count} devices, but neither the {members} seeds (x sweep settings) nor num_inputs="
         f"{cfg.num_inputs} is a multiple of {count}; the run stays on one device "
         f"(choose num_seeds or num_inputs divisible by {count} to use them all)",
         stacklevel=2,
     )
-    return Plan(None, None)
+    return Placement(None, None)
+
+
+# trainer.py's name for ``Placement`` until trainer.py (another branch) imports that name; no
+# other module uses it
+Plan = Placement

@@ -653,10 +653,10 @@ for changes in (dict(num_seeds=4), dict(num_inputs=4, baseline="meta")):
     np.testing.assert_allclose(
         everywhere.evaluations["test_return"], one.evaluations["test_return"], rtol=1e-5
     )
-from idb_jax.sharding import plan
-line = plan(tiny_config(num_seeds=8), members=8).describe(8, 2)
+from idb_jax.sharding import placement
+line = placement(tiny_config(num_seeds=8), members=8).describe(8, 2)
 assert line.startswith("4 devices (") and line.endswith("8 seeds (x sweep settings), 2 per device")
-line = plan(tiny_config(num_inputs=4), members=1).describe(1, 4)
+line = placement(tiny_config(num_inputs=4), members=1).describe(1, 4)
 assert line.endswith("each seed's 4 input sequences and their rollouts, 1 per device"), line
 print("ok")
 """

@@ -1,7 +1,7 @@
 """MuJoCo's C engine behind the MuJoCo environments (``physics="c"``), for CPUs.
 
-MJX is written for accelerators; on a CPU MuJoCo's own C engine steps the same models 15x to
-18x faster at batches of 64 to 256 (docs/RESULTS.md). ``CPhysics`` keeps the environments'
+MJX is written for accelerators; on a CPU MuJoCo's own C engine steps the same models many
+times faster at training's batch sizes (docs/RESULTS.md). ``CPhysics`` keeps the environments'
 contract (pure ``reset`` and ``step`` that jit and vmap, the state a pytree of fixed shapes) by
 calling the C engine from inside the compiled step through one host callback
 (``jax.pure_callback``):

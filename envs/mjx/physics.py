@@ -64,12 +64,11 @@ mjx = import_without_lines("mujoco.mjx", WARP_IMPORT_MESSAGES)
 
 # XLA's CPU fusion emitters (the default in jaxlib 0.10) turn MJX's kinematics, which chains one
 # rotation per body down the tree, into code whose cost grows about geometrically with the tree's
-# depth. On a 2-core CPU, one vmapped ``mjx.step`` of the 10-level pusher arm took about 0.1 s
-# at batch 1 and 6 s at batch 16, against about 2 ms for batch 16 with XLA's older emitters
-# (docs/RESULTS.md, "arm7dof_tracking on the CPU"). The flag only chooses how XLA generates CPU
-# code. jaxlib 0.11 no longer knows it, and XLA aborts the process at start on an unknown flag
-# in XLA_FLAGS (seen with jaxlib 0.11.2 on an H100: every MJX training run died at once), so it
-# is set only for the jaxlib versions known to have it.
+# depth: the 10-level pusher arm's vmapped step is orders of magnitude slower than with XLA's
+# older emitters (docs/RESULTS.md, "arm7dof_tracking on the CPU"). The flag only chooses how XLA
+# generates CPU code. jaxlib 0.11 no longer knows it, and XLA aborts the process at start on an
+# unknown flag in XLA_FLAGS (every MJX training run died at once with jaxlib 0.11.2), so it is
+# set only for the jaxlib versions known to have it.
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 CPU_FUSION_FLAG_JAXLIB = ((0, 10), (0, 10))  # first and last (major, minor) that know it
 
