@@ -39,15 +39,8 @@ after that ``step`` keeps returning ``done=True`` and reward 0.
 Reset: the cheetah's ``qpos`` gets ``U[-0.1, 0.1]`` noise and its ``qvel`` ``0.1 * N(0, 1)``
 (the standard reset); the tiles start at rest at the water line.
 
-Contacts. The cheetah's five colliding capsules (head, thighs, feet) could touch any of the 50
-tiles: 250 capsule-box pairs. MJX checks every pair it is given, so the model sets MJX's
-``max_geom_pairs`` (a custom numeric) to ``max_tile_pairs = 10``: each physics step ranks
-the 250 pairs by the distance of their bounding spheres and runs the narrow phase on the ten
-closest only. A geom over the pathway overlaps the bounding spheres of at most two or three
-tiles, so the ten pairs include every touching pair (checked against MuJoCo's own collision
-detection in ``tests/test_mjx_envs.py``) and the contact count stays near the standard
-HalfCheetah's. The C engine (``physics="c"``) ignores that numeric and checks every pair with
-its own broad phase, so both backends find the same contacts.
+Contacts: the narrow phase runs on the ``max_tile_pairs = 10`` closest of the 250 capsule-tile
+pairs a step (MJX's ``max_geom_pairs``), which include every touching pair (docs/DESIGN.md).
 """
 
 from __future__ import annotations
