@@ -48,17 +48,17 @@ def choices(cls: type, name: str) -> tuple[str, ...]:
     return typing.get_args(literal)
 
 
-# A rule: (test, what the message says the field must be).
-_INTEGER = (lambda v: v >= 1, "an integer >= 1")
-_POSITIVE = (lambda v: v > 0, "> 0")
-_FRACTION = (lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
-_DECAYS = (lambda v: all(0.0 <= d < 1.0 for d in v), "each in [0, 1)")
-_POSITIVE_OR_NONE = (lambda v: v is None or v > 0, "> 0 or None")
+# A rule: (test, what the message says of the field: "FIELD must ..., got VALUE").
+_INTEGER = (lambda v: v >= 1, "must be an integer >= 1")
+_POSITIVE = (lambda v: v > 0, "must be > 0")
+_FRACTION = (lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
+_DECAYS = (lambda v: all(0.0 <= d < 1.0 for d in v), "must each be in [0, 1)")
+_POSITIVE_OR_NONE = (lambda v: v is None or v > 0, "must be > 0 or None")
 
 # The fields each section checks on their own, by the config's sections (the cross-field
 # checks are in the section's function).
 WHAT_TO_TRAIN = {
-    "physics_threads": (lambda v: v is None or v >= 1, ">= 1 (or None: the CPUs)"),
+    "physics_threads": (lambda v: v is None or v >= 1, "must be >= 1 (or None: the CPUs)"),
     "num_seeds": _INTEGER,
 }
 HOW_MUCH = dict.fromkeys(("num_iterations", "num_inputs", "rollouts_per_input"), _INTEGER)
@@ -67,8 +67,11 @@ POLICY_UPDATE = {
     "gae_lambda": _FRACTION,
     "learning_rate": _POSITIVE,
     "entropy_decay_iterations": _INTEGER,
-    "hidden_sizes": (lambda v: len(v) >= 1 and all(h >= 1 for h in v), "non-empty positive sizes"),
-    "reward_scale": (lambda v: v is None or v > 0, "> 0 (or None for the env's hint)"),
+    "hidden_sizes": (
+        lambda v: len(v) >= 1 and all(h >= 1 for h in v),
+        "must be non-empty positive sizes",
+    ),
+    "reward_scale": (lambda v: v is None or v > 0, "must be > 0 (or None for the env's hint)"),
 }
 PPO_AND_TRPO = {
     "ppo_clip": _POSITIVE,
@@ -76,38 +79,38 @@ PPO_AND_TRPO = {
     "ppo_minibatches": _INTEGER,
     "trpo_max_kl": _POSITIVE,
     "trpo_cg_iterations": _INTEGER,
-    "trpo_cg_damping": (lambda v: v >= 0, ">= 0"),
+    "trpo_cg_damping": (lambda v: v >= 0, "must be >= 0"),
     "trpo_fisher_every": _INTEGER,
     "trpo_chunk_steps": (
         lambda v: v is None or v >= 1,
-        "an integer >= 1 (or None: every step slot in one pass)",
+        "must be an integer >= 1 (or None: every step slot in one pass)",
     ),
     "trpo_backtrack_steps": _INTEGER,
-    "trpo_backtrack_ratio": (lambda v: 0.0 < v < 1.0, "in (0, 1)"),
+    "trpo_backtrack_ratio": (lambda v: 0.0 < v < 1.0, "must be in (0, 1)"),
 }
 BASELINES_RULES = {
     "value_learning_rate": _POSITIVE,
     "meta_learning_rate": _POSITIVE,
     "inner_learning_rate": _POSITIVE,
-    "value_time_frequencies": (lambda v: v >= 0, ">= 0"),
+    "value_time_frequencies": (lambda v: v >= 0, "must be >= 0"),
     "value_huber_delta": _POSITIVE_OR_NONE,
-    "value_epochs": (lambda v: v >= 1, ">= 1"),
+    "value_epochs": (lambda v: v >= 1, "must be >= 1"),
     "meta_head_strength": _POSITIVE,
-    "lstm_size": (lambda v: v >= 1, ">= 1"),
+    "lstm_size": (lambda v: v >= 1, "must be >= 1"),
     "lstm_future_decays": _DECAYS,
-    "future_horizons": (lambda v: all(h >= 1 for h in v), "each an integer >= 1"),
+    "future_horizons": (lambda v: all(h >= 1 for h in v), "must each be an integer >= 1"),
     "future_decays": _DECAYS,
-    "future_conv_channels": (lambda v: v >= 0, "an integer >= 0"),
+    "future_conv_channels": (lambda v: v >= 0, "must be an integer >= 0"),
     "future_conv_dilations": (
         lambda v: len(v) >= 1 and all(d >= 1 for d in v),
-        "non-empty integers >= 1",
+        "must be non-empty integers >= 1",
     ),
 }
 # meta and meta_head only (Algorithm 1's inner loop)
 META_RULES = {
-    "inner_steps": (lambda v: v >= 1, ">= 1"),
+    "inner_steps": (lambda v: v >= 1, "must be >= 1"),
     "inner_max_grad_norm": _POSITIVE_OR_NONE,
-    "inner_sample_steps": (lambda v: v is None or v >= 1, ">= 1 or None"),
+    "inner_sample_steps": (lambda v: v is None or v >= 1, "must be >= 1 or None"),
 }
 EVALUATION = dict.fromkeys(("num_test_inputs", "eval_every"), _INTEGER)
 SPEED = {"unroll": _INTEGER}
@@ -116,7 +119,7 @@ SPEED = {"unroll": _INTEGER}
 def _check_rules(cfg: Any, rules: dict[str, tuple[Any, str]]) -> None:
     for name, (ok, allowed) in rules.items():
         value = getattr(cfg, name)
-        _check(ok(value), f"{name} must be {allowed}, got {value!r}")
+        _check(ok(value), f"{name} {allowed}, got {value!r}")
 
 
 def _check_what_to_train(cfg: Any) -> None:
