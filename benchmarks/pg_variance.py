@@ -154,7 +154,7 @@ class Probe:
         bases = {}
         for name, member in self.members.items():
             _, batch = streams[name == "multi"]
-            _, bases[name], _ = member.values_and_update(ps.baselines[name], batch)
+            _, bases[name], _ = member.fit(ps.baselines[name], batch)
         train = ps.train
         if train_policy:
             traj, batch = streams[self.driver_on_pool]

@@ -212,9 +212,7 @@ class Trainer:
         caller's)."""
         cfg = self.cfg
         obs, returns = batch.obs, batch.returns
-        values, baseline_state, base_metrics = self.baseline.values_and_update(
-            state.baseline_state, batch
-        )
+        values, baseline_state, base_metrics = self.baseline.fit(state.baseline_state, batch)
         values = jax.lax.stop_gradient(values)
         # lambda = 1 (GAE off, the paper's setting) is G_t - b_t; gae() matches it to rounding.
         if cfg.gae_lambda == 1.0:

@@ -11,6 +11,7 @@ scan per baseline (``theorem_scan``).
 
 import dataclasses
 import functools
+import inspect
 import itertools
 from typing import NamedTuple
 
@@ -20,13 +21,14 @@ import numpy as np
 import pytest
 
 from idb_jax import Trainer
-from idb_jax.baselines import BaselineBatch, EnvSpec, make_baseline
+from idb_jax.baselines import REGISTRY, BaselineBatch, EnvSpec, make_baseline
 from idb_jax.baselines.features import window_means
 from idb_jax.baselines.group import leave_one_out_mean
 from idb_jax.baselines.group_residual import GroupResidualBaseline
-from idb_jax.baselines.meta import MetaBaseline
+from idb_jax.baselines.meta import MetaBaseline, MetaHeadBaseline
 from idb_jax.baselines.state import StateBaseline, ValueState, value_loss
 from idb_jax.config import BASELINES as ALL_BASELINES
+from idb_jax.config import TrainConfig
 from idb_jax.returns import discounted_returns
 from tests.conftest import TINY_ENVS, tiny_config
 
@@ -55,6 +57,8 @@ NUM_FIT, NUM_PILOT, NUM_RANDOM_DIRECTIONS, MAX_Z = 32, 64, 3, 4.0
 POLICY_SCALE = 30.0
 
 assert_same = np.testing.assert_array_equal
+# The meta baselines of sections 3-4: hidden sizes, meta and inner learning rates, inner steps.
+META = dict(hidden_sizes=(16, 8), meta_learning_rate=1e-2, inner_learning_rate=0.05, inner_steps=5)
 
 
 def assert_trees_equal(a, b):
@@ -105,12 +109,12 @@ def _random_batch(key, n, k, num_steps, obs_size, feature_size, index):
 
 
 def both_values(baseline):
-    """``values`` and the trainer's ``values_and_update`` in one compiled function."""
+    """``values`` and the trainer's ``fit`` in one compiled function."""
 
     def run(state, batch):
         values = baseline.values(state, batch)
-        update_values, new_state, metrics = baseline.values_and_update(state, batch)
-        return values, update_values, new_state, metrics
+        fit_values, new_state, metrics = baseline.fit(state, batch)
+        return values, fit_values, new_state, metrics
 
     return jax.jit(run)
 
@@ -244,8 +248,23 @@ def collected():
     return get
 
 
+# --- 0. built from the config -------------------------------------------------------------------
+@pytest.mark.parametrize("name", BASELINES)
+def test_each_keyword_of_a_baseline_is_the_config_field_of_that_name(name):
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert set(inspect.signature(REGISTRY[name]).parameters) <= fields
+    assert REGISTRY[name].name == name
+
+
+def test_meta_head_is_meta_with_the_step_head():
+    cfg = config("meta_head").replace(meta_head_strength=0.25, value_huber_delta=None)
+    head, plain = make_baseline(cfg), make_baseline(cfg.replace(baseline="meta"))
+    assert head.step_head and not plain.step_head
+    assert head.head_strength == plain.head_strength == 0.25 and head.huber_delta is None
+
+
 # --- 1. shapes and masks -----------------------------------------------------------------------
-# (That the trainer's values_and_update gives finite values on every collected batch of every
+# (That ``fit`` gives finite values on every collected batch of every
 # env of section 7 is checked there.) grid_world_1d's episodes always last the horizon, so
 # episodes that end early are made by hand: a collected batch with a mask that is 0 from a
 # per-rollout end step on, and returns recomputed from its rewards as the trainer does
@@ -342,7 +361,9 @@ def test_group_residual_is_v_plus_the_other_running_rollouts_mean_residual(ended
     """``group_residual`` against a Python loop: V(s_jt) plus the mean of G - V(s) at step t
     over the other rollouts of the input still running at t (ended rollouts do not count)."""
     spec, batch, _, _ = ended
-    baseline = GroupResidualBaseline((8,), 1e-3, time_frequencies=2)
+    baseline = GroupResidualBaseline(
+        hidden_sizes=(8,), value_learning_rate=1e-3, value_time_frequencies=2
+    )
     state = compiled_init(baseline, 3, spec)
     v = np.asarray(StateBaseline.values(baseline, state, batch))
     values = np.asarray(jax.jit(baseline.values)(state, batch))
@@ -363,9 +384,9 @@ def test_group_residual_is_v_plus_the_other_running_rollouts_mean_residual(ended
 def test_meta_baseline_of_a_rollout_ignores_its_own_returns_and_later_obs(
     first_order, inner_sample_steps, step_head
 ):
-    meta = MetaBaseline(
-        (16, 8), 1e-2, 0.05, 5, first_order, inner_sample_steps,
-        time_frequencies=3 if step_head else 0, step_head=step_head,
+    meta = (MetaHeadBaseline if step_head else MetaBaseline)(
+        **META, first_order=first_order, inner_sample_steps=inner_sample_steps,
+        value_time_frequencies=3 if step_head else 0,
     )  # fmt: skip
     batch = random_batch(8, n=2, k=4, num_steps=6, obs_size=3, feature_size=2)
     state = compiled_init(meta, 9, EnvSpec(3, 2, 6))
@@ -421,7 +442,7 @@ def meta_errors(meta, data, seed):
     state = compiled_init(meta, seed, EnvSpec(2, 1, 8))
 
     def train_step(state, key):
-        _, state, metrics = meta.values_and_update(state, data(key))
+        _, state, metrics = meta.fit(state, data(key))
         return state, metrics["value_loss"]
 
     def errors(state, key):
@@ -446,8 +467,8 @@ def meta_errors(meta, data, seed):
 
 
 def test_meta_step_head_fits_each_inputs_profile_over_the_steps():
-    with_head = MetaBaseline((16, 8), 1e-2, 0.05, 5, step_head=True)
-    without = MetaBaseline((16, 8), 1e-2, 0.05, 5)
+    with_head = MetaHeadBaseline(**META)
+    without = MetaBaseline(**META)
     _, adapted, plain = meta_errors(with_head, profile_regression, 10)
     _, adapted_sgd, _ = meta_errors(without, profile_regression, 10)
     assert plain > 5.0, plain  # no profile common to the inputs: the prior cannot know c_i
@@ -456,7 +477,7 @@ def test_meta_step_head_fits_each_inputs_profile_over_the_steps():
 
 
 def test_meta_adaptation_lowers_the_held_out_value_loss():
-    meta = MetaBaseline((16, 8), 1e-2, 0.05, 5)
+    meta = MetaBaseline(**META)
     adapted_0, adapted, plain = meta_errors(meta, offset_regression, 10)
     # the unadapted meta network cannot do better than the offsets' variance (9)
     assert plain > 5.0, plain
@@ -493,10 +514,7 @@ def test_multi_update_touches_only_the_networks_of_the_batch(steps):
     assert_trees_equal(tree_index(new.opt_state, 1), tree_index(state.opt_state, 1))
     # networks 2 and 0 took one Adam step each, on the rollouts of their own input sequence
     cfg = config("multi")
-    single = StateBaseline(
-        cfg.hidden_sizes, cfg.value_learning_rate, cfg.value_time_frequencies, cfg.value_epochs,
-        cfg.value_huber_delta,
-    )  # fmt: skip
+    single = StateBaseline.from_config(cfg)
     for row, net in enumerate((2, 0)):
         own = ValueState(tree_index(state.params, net), tree_index(state.opt_state, net))
         rows = batch._replace(
@@ -504,7 +522,7 @@ def test_multi_update_touches_only_the_networks_of_the_batch(steps):
             returns=batch.returns[row : row + 1],
             mask=batch.mask[row : row + 1],
         )
-        expected, _ = jax.jit(single.update)(own, rows)
+        _, expected, _ = jax.jit(single.fit)(own, rows)
         got = ValueState(tree_index(new.params, net), tree_index(new.opt_state, net))
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -607,16 +625,15 @@ def test_future_config_is_validated(changes, message):
 
 
 # --- 7. Theorem 1: E[sum_t grad log pi(a_t | s_t) b_t] = 0, on every discrete env -------------
-# The setting. On each discrete env (tiny sizes, n=2 inputs x k=4 rollouts) and on
-# walker2d_wind (24-step episodes, Gaussian policy; slow), one fixed random policy
-# (``fixed_random_policy``); each sample is one batch of Trainer.collect, reduced to its
-# projections sum_t (d/de log pi(a_t | s_t; theta + e v)) b_t on 4 fixed directions v of the
-# policy parameters: the policy gradient (estimated on pilot batches of its own) and 3 Gaussian
-# ones. The baseline learns as in training: the values of batch s come from
-# ``values_and_update`` with the state fitted on batches < s, which are independent of batch
-# s's actions given its inputs, so each term has conditional mean 0 (a martingale difference
-# sequence) and the usual standard error of the mean applies. The first NUM_FIT batches only
-# fit the baseline, so that it is not trivial.
+# The setting. On each discrete env (tiny sizes, n=2 inputs x k=4 rollouts) and on walker2d_wind
+# (24-step episodes, Gaussian policy; slow), one fixed random policy (``fixed_random_policy``); each
+# sample is one batch of ``Trainer.collect``, reduced to its projections sum_t (d/de log
+# pi(a_t | s_t; theta + e v)) b_t on 4 fixed directions v of the policy parameters: the policy
+# gradient (estimated on pilot batches of its own) and 3 Gaussian ones. The baseline learns as in
+# training: the values of batch s come from ``fit`` with the state fitted on batches < s, which are
+# independent of batch s's actions given its inputs, so each term has conditional mean 0 (a
+# martingale difference sequence) and the usual standard error of the mean applies. The first
+# NUM_FIT batches only fit the baseline, so that it is not trivial.
 # One compile per baseline. Every env's batches are zero-padded to PAD, the largest of these
 # shapes (abr's 25 observations, load balancing's 2 input features, 24 steps): padded steps
 # have mask 0 and padded observation and feature columns are always 0, so they change what a
@@ -674,13 +691,13 @@ def padded(batches: BaselineBatch, spec: EnvSpec) -> BaselineBatch:
 
 @functools.cache
 def theorem_scan(name):
-    """``config(name)``'s baseline and ``values_and_update`` scanned over CHUNK batches,
+    """``config(name)``'s baseline and ``fit`` scanned over CHUNK batches,
     compiled once (at PAD) for every env."""
     baseline = make_baseline(config(name))
 
     def run(state, batches):
         def body(state, batch):
-            values, state, _ = baseline.values_and_update(state, batch)
+            values, state, _ = baseline.fit(state, batch)
             return state, values
 
         return jax.lax.scan(body, state, batches)
@@ -689,7 +706,7 @@ def theorem_scan(name):
 
 
 def trainer_values(name, data: Collected) -> np.ndarray:
-    """The values the trainer's sequence of ``values_and_update`` gives every batch of
+    """The values the trainer's sequence of ``fit`` gives every batch of
     ``data``, ``[S, n, k, T]``."""
     baseline, run = theorem_scan(name)
     state = compiled_init(baseline, 21, PAD)

@@ -4,18 +4,21 @@ A baseline turns a batch of rollouts, ``[n input sequences, k rollouts each, T s
 a value per step to subtract from the return-to-go, and learns from the same batch. An
 algorithm never knows which baseline it got; the trainer calls
 
-    values = baseline.values(state, batch)          # before the policy update
-    state, metrics = baseline.update(state, batch)  # after it
+    values, state, metrics = baseline.fit(state, batch)
 
-Theorem 1 of the paper is the contract: ``values[i, j, t]`` may depend on the observation at
-``t``, on the input sequence (``batch.input_features``, ``batch.input_index``) and on the
-*other* rollouts, but never on rollout ``(i, j)``'s own actions at or after ``t``; then the
-policy gradient stays unbiased.
+where ``values`` are those of the state *before* it fits this batch. Theorem 1 of the paper is
+the contract: ``values[i, j, t]`` may depend on the observation at ``t``, on the input sequence
+(``batch.input_features``, ``batch.input_index``) and on the *other* rollouts, but never on
+rollout ``(i, j)``'s own actions at or after ``t``; then the policy gradient stays unbiased.
+
+A baseline is built from a config by name: each keyword of its constructor is the
+``TrainConfig`` field of that name (``from_config``).
 """
 
 from __future__ import annotations
 
 import abc
+import inspect
 from typing import Any, ClassVar, NamedTuple
 
 import jax
@@ -47,29 +50,24 @@ class Baseline(abc.ABC):
     #: fresh input sequences every iteration.
     num_value_networks: int | None = None
 
+    @classmethod
+    def from_config(cls, cfg: Any) -> Baseline:
+        """The baseline with each keyword of its constructor read from ``cfg``'s field of that
+        name (a ``TrainConfig``, or one with traced fields, ``Trainer.with_swept``)."""
+        return cls(**{name: getattr(cfg, name) for name in inspect.signature(cls).parameters})
+
     @abc.abstractmethod
     def init(self, key: jax.Array, spec: EnvSpec) -> Any:
         """The baseline's learnable state (a pytree; ``None`` if it learns nothing)."""
 
     @abc.abstractmethod
+    def fit(self, state: Any, batch: BaselineBatch) -> tuple[jax.Array, Any, dict[str, jax.Array]]:
+        """The value of every step, ``[n, k, T]``, from ``state`` as it was *before* this
+        batch; then learn from the batch. Returns ``(values, new state, scalar metrics)``."""
+
     def values(self, state: Any, batch: BaselineBatch) -> jax.Array:
-        """Baseline value of every step, ``[n, k, T]``."""
-
-    def update(self, state: Any, batch: BaselineBatch) -> tuple[Any, dict[str, jax.Array]]:
-        """Learn from the batch; returns the new state and scalar metrics."""
-        return state, {}
-
-    def values_and_update(
-        self, state: Any, batch: BaselineBatch
-    ) -> tuple[jax.Array, Any, dict[str, jax.Array]]:
-        """``values`` (with the state before the update) and ``update`` in one call.
-
-        What the trainer calls; a baseline whose values and update share work (the MAML
-        inner loops of ``meta``) overrides it to do that work once.
-        """
-        values = self.values(state, batch)
-        state, metrics = self.update(state, batch)
-        return values, state, metrics
+        """``fit``'s values alone, ``[n, k, T]``; the state is not updated."""
+        return self.fit(state, batch)[0]
 
 
 def regression_error(

@@ -94,24 +94,25 @@ class FutureBaseline(LSTMBaseline):
 
     def __init__(
         self,
+        *,
         hidden_sizes: Sequence[int],
-        learning_rate: float,
-        horizons: Sequence[int] = (1, 4, 16, 64),
-        decays: Sequence[float] = (0.9, 0.98, 0.995),
-        conv_channels: int = 8,
-        conv_dilations: Sequence[int] = (1, 4, 16),
-        time_frequencies: int = 0,
-        epochs: int = 1,
-        huber_delta: float | None = None,
+        value_learning_rate: float,
+        future_horizons: Sequence[int] = (1, 4, 16, 64),
+        future_decays: Sequence[float] = (0.9, 0.98, 0.995),
+        future_conv_channels: int = 8,
+        future_conv_dilations: Sequence[int] = (1, 4, 16),
+        value_time_frequencies: int = 0,
+        value_epochs: int = 1,
+        value_huber_delta: float | None = None,
     ):
-        self.huber_delta = huber_delta
-        self.optimizer = optax.adam(learning_rate)
-        self.epochs = epochs
+        self.huber_delta = value_huber_delta
+        self.optimizer = optax.adam(value_learning_rate)
+        self.epochs = value_epochs
         self.net = FutureSummaryValue(
             tuple(hidden_sizes),
-            tuple(horizons),
-            tuple(decays),
-            conv_channels,
-            tuple(conv_dilations),
-            time_frequencies,
+            tuple(future_horizons),
+            tuple(future_decays),
+            future_conv_channels,
+            tuple(future_conv_dilations),
+            value_time_frequencies,
         )

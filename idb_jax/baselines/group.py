@@ -29,3 +29,6 @@ class GroupBaseline(Baseline):
 
     def values(self, state: None, batch: BaselineBatch) -> jax.Array:
         return leave_one_out_mean(batch.returns * batch.mask)
+
+    def fit(self, state: None, batch: BaselineBatch):
+        return self.values(state, batch), state, {}

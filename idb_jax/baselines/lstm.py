@@ -51,20 +51,21 @@ class LSTMBaseline(Baseline):
 
     def __init__(
         self,
+        *,
         hidden_sizes: Sequence[int],
-        learning_rate: float,
+        value_learning_rate: float,
         lstm_size: int,
-        future_decays: Sequence[float] = (),
-        time_frequencies: int = 0,
-        epochs: int = 1,
-        huber_delta: float | None = None,
+        lstm_future_decays: Sequence[float] = (),
+        value_time_frequencies: int = 0,
+        value_epochs: int = 1,
+        value_huber_delta: float | None = None,
     ):
-        self.huber_delta = huber_delta
+        self.huber_delta = value_huber_delta
         self.net = FutureInputValue(
-            tuple(hidden_sizes), lstm_size, tuple(future_decays), time_frequencies
+            tuple(hidden_sizes), lstm_size, tuple(lstm_future_decays), value_time_frequencies
         )
-        self.optimizer = optax.adam(learning_rate)
-        self.epochs = epochs
+        self.optimizer = optax.adam(value_learning_rate)
+        self.epochs = value_epochs
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
         obs = jnp.zeros((1, spec.episode_length, spec.obs_size))
@@ -84,7 +85,8 @@ class LSTMBaseline(Baseline):
         error = regression_error(self._apply(params, batch), batch.returns, self.huber_delta)
         return masked_mean(error, batch.mask)
 
-    def update(self, state: ValueState, batch: BaselineBatch):
+    def fit(self, state: ValueState, batch: BaselineBatch):
+        values = self.values(state, batch)
         params, opt_state, loss = fit_steps(
             lambda p: self._loss(p, batch),
             self.optimizer,
@@ -92,4 +94,4 @@ class LSTMBaseline(Baseline):
             state.opt_state,
             self.epochs,
         )
-        return ValueState(params, opt_state), {"value_loss": loss}
+        return values, ValueState(params, opt_state), {"value_loss": loss}

@@ -55,10 +55,12 @@ from idb_jax.ops import apply_gradients, masked_mean
 
 
 class MetaBaseline(TimedInputs, Baseline):
-    name = "meta"  # "meta_head" with step_head
+    name = "meta"
+    step_head = False  # meta_head's per-step bias, fit exactly in the inner loop
 
     def __init__(
         self,
+        *,
         hidden_sizes: Sequence[int],
         meta_learning_rate: float,
         inner_learning_rate: float,
@@ -66,10 +68,9 @@ class MetaBaseline(TimedInputs, Baseline):
         first_order: bool = False,
         inner_sample_steps: int | None = None,
         inner_max_grad_norm: float | None = None,
-        time_frequencies: int = 0,
-        step_head: bool = False,
-        huber_delta: float | None = None,
-        head_strength: float = 0.1,
+        value_time_frequencies: int = 0,
+        value_huber_delta: float | None = None,
+        meta_head_strength: float = 0.1,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
         self.optimizer = optax.adam(meta_learning_rate)
@@ -78,11 +79,9 @@ class MetaBaseline(TimedInputs, Baseline):
         self.first_order = first_order
         self.inner_sample_steps = inner_sample_steps
         self.inner_max_grad_norm = inner_max_grad_norm
-        self.time_frequencies = time_frequencies
-        self.step_head = step_head
-        self.name = "meta_head" if step_head else "meta"
-        self.huber_delta = huber_delta
-        self.head_strength = head_strength
+        self.time_frequencies = value_time_frequencies
+        self.huber_delta = value_huber_delta
+        self.head_strength = meta_head_strength
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
         params = {"net": self.net.init(key, jnp.zeros((self.input_size(spec),)))}
@@ -171,7 +170,8 @@ class MetaBaseline(TimedInputs, Baseline):
     def values(self, state: ValueState, batch: BaselineBatch) -> jax.Array:
         return self._meta_loss(state.params, batch)[1]
 
-    def values_and_update(self, state: ValueState, batch: BaselineBatch):
+    def fit(self, state: ValueState, batch: BaselineBatch):
+        # The values are the meta loss's own adapted values, at the parameters before the step.
         (loss, values), grads = jax.value_and_grad(self._meta_loss, has_aux=True)(
             state.params, batch
         )
@@ -179,10 +179,12 @@ class MetaBaseline(TimedInputs, Baseline):
         pre = masked_mean(
             (self.unadapted(state.params, batch.obs) - batch.returns) ** 2, batch.mask
         )
-        new = ValueState(params, opt_state)
         metrics = {"value_loss": loss, "meta_value_loss_unadapted": pre}
-        return jax.lax.stop_gradient(values), new, metrics
+        return jax.lax.stop_gradient(values), ValueState(params, opt_state), metrics
 
-    def update(self, state: ValueState, batch: BaselineBatch):
-        _, state, metrics = self.values_and_update(state, batch)
-        return state, metrics
+
+class MetaHeadBaseline(MetaBaseline):
+    """``meta`` with the per-step head (``step_head``), as described above."""
+
+    name = "meta_head"
+    step_head = True

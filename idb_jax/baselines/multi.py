@@ -31,19 +31,20 @@ class MultiValueBaseline(TimedInputs, Baseline):
 
     def __init__(
         self,
+        *,
         hidden_sizes: Sequence[int],
-        learning_rate: float,
+        value_learning_rate: float,
         num_value_networks: int,
-        time_frequencies: int = 0,
-        epochs: int = 1,
-        huber_delta: float | None = None,
+        value_time_frequencies: int = 0,
+        value_epochs: int = 1,
+        value_huber_delta: float | None = None,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
-        self.optimizer = optax.adam(learning_rate)
+        self.optimizer = optax.adam(value_learning_rate)
         self.num_value_networks = num_value_networks
-        self.time_frequencies = time_frequencies
-        self.epochs = epochs
-        self.huber_delta = huber_delta
+        self.time_frequencies = value_time_frequencies
+        self.epochs = value_epochs
+        self.huber_delta = value_huber_delta
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
         keys = jax.random.split(key, self.num_value_networks)
@@ -62,7 +63,8 @@ class MultiValueBaseline(TimedInputs, Baseline):
         params = self._selected(state.params, batch.input_index)
         return jax.vmap(self.apply)(params, batch.obs)
 
-    def update(self, state: ValueState, batch: BaselineBatch):
+    def fit(self, state: ValueState, batch: BaselineBatch):
+        values = self.values(state, batch)
         index = batch.input_index
         params = self._selected(state.params, index)
         opt_state = self._selected(state.opt_state, index)
@@ -76,7 +78,8 @@ class MultiValueBaseline(TimedInputs, Baseline):
             params, opt_state, batch.obs, batch.returns, batch.mask
         )
         scatter = lambda full, part: full.at[index].set(part)
-        return ValueState(
+        new = ValueState(
             jax.tree.map(scatter, state.params, params),
             jax.tree.map(scatter, state.opt_state, opt_state),
-        ), {"value_loss": jnp.mean(losses)}
+        )
+        return values, new, {"value_loss": jnp.mean(losses)}

@@ -62,17 +62,18 @@ class StateBaseline(TimedInputs, Baseline):
 
     def __init__(
         self,
+        *,
         hidden_sizes: Sequence[int],
-        learning_rate: float,
-        time_frequencies: int = 0,
-        epochs: int = 1,
-        huber_delta: float | None = None,
+        value_learning_rate: float,
+        value_time_frequencies: int = 0,
+        value_epochs: int = 1,
+        value_huber_delta: float | None = None,
     ):
         self.net = ValueNetwork(tuple(hidden_sizes))
-        self.optimizer = optax.adam(learning_rate)
-        self.time_frequencies = time_frequencies
-        self.epochs = epochs
-        self.huber_delta = huber_delta
+        self.optimizer = optax.adam(value_learning_rate)
+        self.time_frequencies = value_time_frequencies
+        self.epochs = value_epochs
+        self.huber_delta = value_huber_delta
 
     def init(self, key: jax.Array, spec: EnvSpec) -> ValueState:
         params = self.net.init(key, jnp.zeros((self.input_size(spec),)))
@@ -81,7 +82,8 @@ class StateBaseline(TimedInputs, Baseline):
     def values(self, state: ValueState, batch: BaselineBatch) -> jax.Array:
         return self.net.apply(state.params, self.inputs(batch.obs))
 
-    def update(self, state: ValueState, batch: BaselineBatch):
+    def fit(self, state: ValueState, batch: BaselineBatch):
+        values = self.values(state, batch)
         inputs = self.inputs(batch.obs)
         loss_fn = lambda p: value_loss(
             self.net, p, inputs, batch.returns, batch.mask, self.huber_delta
@@ -89,4 +91,4 @@ class StateBaseline(TimedInputs, Baseline):
         params, opt_state, loss = fit_steps(
             loss_fn, self.optimizer, state.params, state.opt_state, self.epochs
         )
-        return ValueState(params, opt_state), {"value_loss": loss}
+        return values, ValueState(params, opt_state), {"value_loss": loss}
