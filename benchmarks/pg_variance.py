@@ -82,7 +82,7 @@ if not __package__:  # run by path: the repository root on sys.path
 from envs import grid_world
 from envs.heuristics import coin_flip
 from idb_jax import TrainConfig, Trainer, config
-from idb_jax.baselines import make_baseline
+from idb_jax.baselines import BaselineBatch, make_baseline
 from idb_jax.baselines.base import (
     explained_variance,
     input_explained_variance,
@@ -90,7 +90,7 @@ from idb_jax.baselines.base import (
 )
 from idb_jax.keys import train_key
 from idb_jax.ops import masked_mean
-from idb_jax.returns import discounted_returns
+from idb_jax.returns import batch_returns, discounted_returns
 from idb_jax.rollout import rollout
 from idb_jax.trainer import TrainState
 
@@ -142,8 +142,17 @@ class Probe:
         return ProbeState(state, pool, bases)
 
     def collect(self, ps: ProbeState, key: jax.Array, on_pool: bool):
+        """The trajectories ``Trainer.iteration`` collects with ``key`` as its collect key, from
+        the pool's inputs or fresh ones, and the batch its baseline fits."""
         state = ps.train.replace(input_pool=ps.pool if on_pool else None)
-        return self.driver.collect(state, key)
+        trainer = self.driver
+        k_inputs, k_roll, k_fit = jax.random.split(key, 3)
+        inputs, index = trainer.training_inputs(state, k_inputs)
+        traj = trainer.collect(state, inputs, k_roll)
+        returns = batch_returns(traj.reward / trainer.reward_scale, traj.mask, trainer.cfg.gamma)
+        obs = state.obs_stats.normalize(traj.obs)
+        features = trainer.input_features(inputs)
+        return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_fit)
 
     def fit(self, ps: ProbeState, train_policy: bool) -> ProbeState:
         """One iteration: collect the two streams' batches, update every baseline on its own,
@@ -155,12 +164,11 @@ class Probe:
         for name, member in self.members.items():
             _, batch = streams[name == "multi"]
             _, bases[name], _ = member.fit(ps.baselines[name], batch)
-        train = ps.train
-        if train_policy:
-            traj, batch = streams[self.driver_on_pool]
-            train = self.driver.learn(ps.train.replace(input_pool=None), traj, batch)[0]
-            train = train.replace(input_pool=ps.train.input_pool)
-        return ProbeState(train.replace(key=key), ps.pool, bases)
+        train = ps.train.replace(key=key)
+        if train_policy:  # the driver's own iteration, on its own stream (the same batch)
+            own = ps.train.replace(input_pool=ps.pool if self.driver_on_pool else None)
+            train = self.driver.iteration(own)[0].replace(input_pool=ps.train.input_pool)
+        return ProbeState(train, ps.pool, bases)
 
     def measure(
         self, ps: ProbeState, key: jax.Array, batches: int, on_pool: bool

@@ -1,8 +1,9 @@
 """Discounted returns and advantages: pure functions over one rollout's time axis.
 
-Arrays are time-major within a rollout, ``[T]`` (vmap for batches). ``mask[t]`` is 1 where step
-``t`` was taken before the episode ended and 0 after; masked steps have zero reward and get a
-zero return, so episodes that end early need no special casing downstream.
+Arrays are time-major within a rollout, ``[T]``; ``batch_returns`` and ``advantages`` apply them
+to a training batch, ``[n, k, T]``. ``mask[t]`` is 1 where step ``t`` was taken before the
+episode ended and 0 after; masked steps have zero reward and get a zero return, so episodes that
+end early need no special casing downstream.
 """
 
 from __future__ import annotations
@@ -55,3 +56,25 @@ def gae(
 
     _, adv = jax.lax.scan(back, jnp.zeros((), rewards.dtype), (deltas, mask), reverse=True)
     return adv * mask
+
+
+def batch_returns(rewards: jax.Array, mask: jax.Array, gamma: float) -> jax.Array:
+    """``discounted_returns`` of every rollout of a batch ``[n, k, T]``."""
+    over_batch = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))
+    return over_batch(rewards, mask, gamma)
+
+
+def advantages(
+    rewards: jax.Array,
+    returns: jax.Array,
+    values: jax.Array,
+    mask: jax.Array,
+    gamma: float,
+    lam: float,
+) -> jax.Array:
+    """The advantage of every step of a batch ``[n, k, T]``: ``G_t - b_t`` with ``lam = 1`` (GAE
+    off, the paper's setting; ``gae`` equals it up to rounding), else ``gae``."""
+    if lam == 1.0:
+        return (returns - values) * mask
+    over_batch = jax.vmap(jax.vmap(gae, (0, 0, 0, None, None)), (0, 0, 0, None, None))
+    return over_batch(rewards, values, mask, gamma, lam)

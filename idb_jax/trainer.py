@@ -1,14 +1,23 @@
 """The compiled training step: ``Trainer`` and its ``TrainState``.
 
-One iteration, all inside one jitted function: draw ``n`` input sequences (fresh ones, or
-from the input pool of the multi-value baseline), roll each out ``k`` times with the current
-policy (vmapped), compute discounted returns, the baseline and the advantages, update the
-policy (the algorithm) and the baseline, and merge the new observations into the running
-normalization. ``lax.scan`` runs ``eval_every`` iterations per call and then tests the policy
-on the test inputs (``idb_jax.rollout.rollout_test_inputs``), so the host only wakes up
-between chunks (for progress and logging) and the chunk compiles once for the whole run. Many
-seeds are one program: the chunk is vmapped over a leading seed axis of the train state. The
-host loop around the chunks is ``idb_jax.loop.train``; sweeps are ``idb_jax.sweep``.
+``Trainer.iteration`` is one iteration of the paper's loop, on one screen: collect ``k``
+rollouts of each of ``n`` input sequences with the current policy, their returns-to-go, the
+baseline's values and fit, the advantages, the policy update, and the metrics. ``chunk`` runs
+``eval_every`` iterations in one ``lax.scan`` and then tests the policy on the test inputs; it
+is the jitted unit that ``idb_jax.loop.train`` calls (one compile per run; many seeds are one
+program, the chunk vmapped over a leading seed axis of the state).
+
+To follow one iteration, read, in order:
+
+1. ``idb_jax/trainer.py``, ``Trainer.iteration`` (here);
+2. ``idb_jax/rollout.py``, ``rollout_inputs``: the ``[n, k, T]`` trajectories;
+3. ``idb_jax/returns.py``: returns-to-go and advantages;
+4. ``idb_jax/baselines/state.py``, or the baseline of ``cfg.baseline``: ``fit`` (the interface
+   and its Theorem-1 contract are in ``idb_jax/baselines/base.py``);
+5. ``idb_jax/algos/a2c.py``, or the algorithm of ``cfg.algo``: ``update``.
+
+The small helpers they call (``ops.masked_mean``, ``normalization.RunningStats``, the networks
+of ``networks``) say what they do in their names and need not be read to follow it.
 """
 
 from __future__ import annotations
@@ -33,7 +42,7 @@ from idb_jax.keys import test_key, test_rollout_key
 from idb_jax.networks import make_policy_network
 from idb_jax.normalization import Identity, RunningStats
 from idb_jax.ops import masked_mean, normalize
-from idb_jax.returns import discounted_returns, gae
+from idb_jax.returns import advantages, batch_returns
 from idb_jax.rollout import (
     RolloutPolicy,
     Trajectory,
@@ -136,7 +145,8 @@ class Trainer:
             # Start the statistics from one batch of the initial policy, so that the first
             # iteration does not feed raw observations (job sizes in the hundreds) to the
             # networks.
-            traj, _ = self.collect(state, k_warm)
+            k_inputs, k_roll, _ = jax.random.split(k_warm, 3)  # as an iteration draws them
+            traj = self.collect(state, self.training_inputs(state, k_inputs)[0], k_roll)
             state = state.replace(obs_stats=stats.update(traj.obs, traj.mask))
         return state
 
@@ -173,89 +183,61 @@ class Trainer:
         return act
 
     # --- one iteration ----------------------------------------------------------------------
-    def collect(self, state: TrainState, key: jax.Array) -> tuple[Trajectory, BaselineBatch]:
-        """Roll out ``n`` input sequences ``k`` times each with the current policy; the
-        trajectories and what a baseline sees of them."""
-        cfg = self.cfg
-        k_inputs, k_roll, k_base = jax.random.split(key, 3)
-        inputs, index = self.training_inputs(state, k_inputs)
-        inputs = self.placement.constrain_inputs(inputs)
-        behaviour = self.policy(state.policy_params, state.obs_stats)
-        traj = rollout_inputs(
+    def collect(self, state: TrainState, inputs: Any, key: jax.Array) -> Trajectory:
+        """``k`` rollouts of each of the ``n`` input sequences ``inputs`` with the current
+        policy, ``Trajectory [n, k, T]``."""
+        return rollout_inputs(
             self.env,
             self.env_params,
-            behaviour,
-            inputs,
-            k_roll,
-            cfg.rollouts_per_input,
-            unroll=cfg.unroll,
+            self.policy(state.policy_params, state.obs_stats),
+            self.placement.constrain_inputs(inputs),
+            key,
+            self.cfg.rollouts_per_input,
+            unroll=self.cfg.unroll,
             early_exit=self.early_exit,
         )
-        obs = state.obs_stats.normalize(traj.obs)
-        returns = jax.vmap(jax.vmap(discounted_returns, (0, 0, None)), (0, 0, None))(
-            traj.reward / self.reward_scale, traj.mask, cfg.gamma
-        )
-        features = jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
-        return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_base)
+
+    def input_features(self, inputs: Any) -> jax.Array:
+        """``env.input_features`` of each input sequence, ``[n, T, F]``."""
+        return jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
 
     def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-        key, k_collect = jax.random.split(state.key)
-        traj, batch = self.collect(state, k_collect)
-        new_state, metrics = self.learn(state, traj, batch)
-        return new_state.replace(key=key), metrics
-
-    def learn(
-        self, state: TrainState, traj: Trajectory, batch: BaselineBatch
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        """Everything an iteration does with a collected batch: the baseline's values and
-        update, the policy update and the new observation statistics (the key is the
-        caller's)."""
+        """One iteration of the paper's loop (Algorithm 1, lines 3-10, for ``n`` input sequences
+        at once): collect, returns, baseline fit, advantages, policy update, metrics. The values
+        are those of the baseline's state before this batch (Theorem 1's order)."""
         cfg = self.cfg
-        obs, returns = batch.obs, batch.returns
-        values, baseline_state, base_metrics = self.baseline.fit(state.baseline_state, batch)
-        values = jax.lax.stop_gradient(values)
-        # lambda = 1 (GAE off, the paper's setting) is G_t - b_t; gae() matches it to rounding.
-        if cfg.gae_lambda == 1.0:
-            advantage = (returns - values) * traj.mask
+        key, k_collect = jax.random.split(state.key)
+        k_inputs, k_roll, k_fit = jax.random.split(k_collect, 3)
+        inputs, index = self.training_inputs(state, k_inputs)
+        traj = self.collect(state, inputs, k_roll)
+        reward = traj.reward / self.reward_scale  # the one scaling, for returns and GAE
+        returns = batch_returns(reward, traj.mask, cfg.gamma)
+        obs = state.obs_stats.normalize(traj.obs)
+        batch = BaselineBatch(obs, returns, traj.mask, self.input_features(inputs), index, k_fit)
+        values, baseline_state, baseline_metrics = self.baseline.fit(state.baseline_state, batch)
+        values = jax.lax.stop_gradient(values)  # the one stop-gradient: b_t is a constant
+        advantage = advantages(reward, returns, values, traj.mask, cfg.gamma, cfg.gae_lambda)
+        if cfg.normalize_advantages:  # the policy's, not the metrics'
+            policy_advantage = normalize(advantage, traj.mask)
         else:
-            advantage = jax.vmap(jax.vmap(gae, (0, 0, 0, None, None)), (0, 0, 0, None, None))(
-                traj.reward / self.reward_scale, values, traj.mask, cfg.gamma, cfg.gae_lambda
-            )
-        policy_advantage = (
-            normalize(advantage, traj.mask) if cfg.normalize_advantages else advantage
-        )
+            policy_advantage = advantage
         policy_params, algo_state, algo_metrics = self.algo.update(
             state.policy_params,
             state.algo_state,
             PolicyBatch(obs, traj.action, traj.log_prob, policy_advantage, traj.mask),
             state.iteration,
         )
-        new_state = TrainState(
+        new_state = state.replace(
             policy_params=policy_params,
             algo_state=algo_state,
             obs_stats=state.obs_stats.update(traj.obs, traj.mask),
             baseline_state=baseline_state,
-            input_pool=state.input_pool,
             iteration=state.iteration + 1,
-            key=state.key,
+            key=key,
         )
-        metrics = {
-            "train_return": jnp.mean(episode_returns(traj)),
-            "env_steps": jnp.sum(traj.mask),
-            "advantage_rms": jnp.sqrt(masked_mean(advantage**2, traj.mask)),
-            "explained_variance": explained_variance(returns, values, traj.mask),
-            "input_explained_variance": input_explained_variance(returns, values, traj.mask),
-            "within_input_explained_variance": within_input_explained_variance(
-                returns, values, traj.mask
-            ),
-            **algo_metrics,
-            **base_metrics,
-        }
-        if "grad_norm" in algo_metrics:
-            # Exactly zero: no step of any algorithm can move the policy (a saturated softmax
-            # after too large a learning rate gives this from one iteration to the next); a
-            # small but nonzero norm is ordinary convergence and is not flagged.
-            metrics["policy_stalled"] = (algo_metrics["grad_norm"] == 0).astype(jnp.float32)
+        metrics = iteration_metrics(
+            traj, returns, values, advantage, algo_metrics, baseline_metrics
+        )
         return new_state, metrics
 
     # --- testing ------------------------------------------------------------------------------
@@ -306,6 +288,36 @@ class Trainer:
 STATE_PARTS = ("policy_params", "algo_state", "obs_stats", "baseline_state")
 
 
+def iteration_metrics(
+    traj: Trajectory,
+    returns: jax.Array,
+    values: jax.Array,
+    advantage: jax.Array,
+    algo_metrics: dict[str, jax.Array],
+    baseline_metrics: dict[str, jax.Array],
+) -> dict[str, jax.Array]:
+    """An iteration's scalar metrics: the batch's, how well the baseline's values explain its
+    returns, and the algorithm's and the baseline's own."""
+    metrics = {
+        "train_return": jnp.mean(episode_returns(traj)),
+        "env_steps": jnp.sum(traj.mask),
+        "advantage_rms": jnp.sqrt(masked_mean(advantage**2, traj.mask)),
+        "explained_variance": explained_variance(returns, values, traj.mask),
+        "input_explained_variance": input_explained_variance(returns, values, traj.mask),
+        "within_input_explained_variance": within_input_explained_variance(
+            returns, values, traj.mask
+        ),
+        **algo_metrics,
+        **baseline_metrics,
+    }
+    if "grad_norm" in algo_metrics:
+        # Exactly zero: no step of any algorithm can move the policy (a saturated softmax
+        # after too large a learning rate gives this from one iteration to the next); a
+        # small but nonzero norm is ordinary convergence and is not flagged.
+        metrics["policy_stalled"] = (algo_metrics["grad_norm"] == 0).astype(jnp.float32)
+    return metrics
+
+
 def check_trainable(cfg: TrainConfig, env: Any, params: Any) -> None:
     """Refuse, with a ``ValueError`` and before any work, a run that no training can learn:
     a discrete env with one action (every policy is the same policy: its gradient is exactly
@@ -344,4 +356,5 @@ __all__ = [
     "Trainer",
     "check_trainable",
     "finite_parts",
+    "iteration_metrics",
 ]

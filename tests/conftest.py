@@ -75,6 +75,22 @@ def tiny():
     return tiny_config
 
 
+def trainer_batch(trainer, state, key):
+    """The trajectories ``Trainer.iteration`` collects from ``state`` with ``key`` as its
+    collect key (the second half of ``split(state.key)``), and the batch its baseline fits
+    (``test_trainer`` checks that it is the trainer's)."""
+    from idb_jax.baselines import BaselineBatch
+    from idb_jax.returns import batch_returns
+
+    k_inputs, k_roll, k_fit = jax.random.split(key, 3)
+    inputs, index = trainer.training_inputs(state, k_inputs)
+    traj = trainer.collect(state, inputs, k_roll)
+    returns = batch_returns(traj.reward / trainer.reward_scale, traj.mask, trainer.cfg.gamma)
+    obs = state.obs_stats.normalize(traj.obs)
+    features = trainer.input_features(inputs)
+    return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_fit)
+
+
 _CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
 _OWN_CACHE = "IDB_JAX_TEST_CACHE_OWNER"
 

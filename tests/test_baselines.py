@@ -2,9 +2,9 @@
 multi's one network per input, meta's adaptation, and Theorem 1 on every discrete env (no
 baseline biases the policy gradient; a baseline that reads the rollout's own return does).
 
-Compiling dominates the cost, so the batches of ``Trainer.collect`` are drawn once per env
-(fixture ``collected``), each baseline's step on grid_world_1d's shapes is compiled once
-(fixture ``steps``) and shared by every test whose batch has that shape, and the Theorem-1
+Compiling dominates the cost, so the trainer's batches (``conftest.trainer_batch``) are drawn
+once per env (fixture ``collected``), each baseline's step on grid_world_1d's shapes is compiled
+once (fixture ``steps``) and shared by every test whose batch has that shape, and the Theorem-1
 test runs every env's batches, padded to one common shape (``PAD``), through one compiled
 scan per baseline (``theorem_scan``).
 """
@@ -30,7 +30,7 @@ from idb_jax.baselines.state import StateBaseline, ValueState, value_loss
 from idb_jax.config import BASELINES as ALL_BASELINES
 from idb_jax.config import TrainConfig
 from idb_jax.returns import discounted_returns
-from tests.conftest import TINY_ENVS, tiny_config
+from tests.conftest import TINY_ENVS, tiny_config, trainer_batch
 
 BASELINES = list(ALL_BASELINES)
 LEARNING = [b for b in BASELINES if b != "group"]
@@ -183,7 +183,7 @@ def policy_directions(key, trainer, state, gaussian):
     own return shows most: that leak's mean is the policy gradient), then ``gaussian``."""
 
     def pilot(key):
-        traj, batch = trainer.collect(state, key)
+        traj, batch = trainer_batch(trainer, state, key)
         advantage = batch.returns - leave_one_out_mean(batch.returns)
         log_prob = lambda p: jnp.sum(log_probs(trainer, p, traj, batch) * advantage)
         return jax.grad(log_prob)(state.policy_params)
@@ -203,7 +203,7 @@ def gaussian_directions(trainer, seed):
 
 
 def collect(env):
-    """NUM_FIT + THEOREM_SAMPLES[env] batches of ``Trainer.collect`` at one fixed random policy,
+    """NUM_FIT + THEOREM_SAMPLES[env] batches of the trainer at one fixed random policy,
     with inputs drawn from the multi baseline's fixed pool: Theorem 1 holds given each input
     sequence, so these batches serve every baseline (and one compile per env serves them all)."""
     cfg = config("multi", env)
@@ -216,7 +216,7 @@ def collect(env):
         directions = policy_directions(k_pilot, trainer, state, gaussian)
 
         def one(key):
-            traj, batch = trainer.collect(state, key)
+            traj, batch = trainer_batch(trainer, state, key)
             log_prob = lambda p: log_probs(trainer, p, traj, batch)
             scores = jax.vmap(lambda v: jax.jvp(log_prob, (params,), (v,))[1])(directions)
             recomputed = jnp.max(jnp.abs(log_prob(params) - traj.log_prob * traj.mask))
@@ -627,7 +627,7 @@ def test_future_config_is_validated(changes, message):
 # --- 7. Theorem 1: E[sum_t grad log pi(a_t | s_t) b_t] = 0, on every discrete env -------------
 # The setting. On each discrete env (tiny sizes, n=2 inputs x k=4 rollouts) and on walker2d_wind
 # (24-step episodes, Gaussian policy; slow), one fixed random policy (``fixed_random_policy``); each
-# sample is one batch of ``Trainer.collect``, reduced to its projections sum_t (d/de log
+# sample is one batch of the trainer (``trainer_batch``), reduced to its projections sum_t (d/de log
 # pi(a_t | s_t; theta + e v)) b_t on 4 fixed directions v of the policy parameters: the policy
 # gradient (estimated on pilot batches of its own) and 3 Gaussian ones. The baseline learns as in
 # training: the values of batch s come from ``fit`` with the state fitted on batches < s, which are

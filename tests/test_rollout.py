@@ -175,7 +175,7 @@ def test_trainer_rollouts_and_tests_are_the_same_with_and_without_early_exit():
     """Plumbing through the trainer (its rollouts and its test): on an env whose episodes all
     run their full length the while loop takes every step, so both give the same numbers."""
     from idb_jax import Trainer
-    from tests.conftest import tiny_config
+    from tests.conftest import tiny_config, trainer_batch
 
     cfg = tiny_config("load_balance_2")
     assert not Trainer(cfg).early_exit  # auto: off for an env whose episodes never end early
@@ -184,7 +184,7 @@ def test_trainer_rollouts_and_tests_are_the_same_with_and_without_early_exit():
         trainer = Trainer(cfg.replace(early_exit=flag))
         assert trainer.early_exit == flag
         state = jax.jit(trainer.init)(jax.random.key(0))
-        traj, batch = jax.jit(trainer.collect)(state, jax.random.key(1))
+        traj, batch = jax.jit(functools.partial(trainer_batch, trainer))(state, jax.random.key(1))
         tested = jax.jit(trainer.test_returns)(state, trainer.test_inputs())
         out.append((traj.reward, traj.mask, batch.returns, tested))
     for a, b in zip(*out, strict=True):

@@ -6,6 +6,7 @@ import time
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -13,7 +14,7 @@ from idb_jax import TrainConfig, Trainer, evaluate, train
 from idb_jax.config import BASELINES
 from idb_jax.evaluate import Scores
 from idb_jax.normalization import Identity
-from tests.conftest import TINY_ENVS, tiny_config
+from tests.conftest import TINY_ENVS, tiny_config, trainer_batch
 
 
 def test_the_training_chunk_compiles_once():
@@ -126,6 +127,32 @@ def test_test_inputs_come_from_a_stream_training_never_uses():
     state = jax.jit(trainer.init)(jax.random.key(0))
     train_inputs, _ = trainer.training_inputs(state, jax.random.split(state.key)[0])
     assert not np.isin(np.asarray(train_inputs.job_size), np.asarray(test.job_size)).any()
+
+
+def test_the_baseline_tests_batches_are_the_ones_the_trainer_fits():
+    """``conftest.trainer_batch``, the batches the baseline tests draw, is the batch that
+    ``Trainer.iteration`` gives its baseline to fit (multi: the input index matters too)."""
+    trainer = Trainer(tiny_config(baseline="multi"))
+    seen = {}
+    fit = trainer.baseline.fit
+
+    def spy(baseline_state, batch):
+        seen["batch"] = batch
+        return fit(baseline_state, batch)
+
+    trainer.baseline.fit = spy
+
+    @jax.jit
+    def run(state):
+        trainer.iteration(state)
+        return seen["batch"], trainer_batch(trainer, state, jax.random.split(state.key)[1])[1]
+
+    fitted, drawn = run(jax.jit(trainer.init)(jax.random.key(4)))
+    as_data = lambda x: (
+        jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    )
+    for a, b in zip(jax.tree.leaves(fitted), jax.tree.leaves(drawn), strict=True):
+        np.testing.assert_array_equal(np.asarray(as_data(a)), np.asarray(as_data(b)))
 
 
 def test_learning_smoke_a2c_beats_uniform_random_on_load_balance_2():
