@@ -189,7 +189,6 @@ class Probe:
                     values = jnp.full_like(batch.returns, jnp.nan)
                 else:
                     values = self.members[name].values(ps.baselines[name], batch)
-                values = jax.lax.stop_gradient(values)
                 advantage = (batch.returns - values) * batch.mask
 
                 def rollout_sum(params, obs, action, advantage):

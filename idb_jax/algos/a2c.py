@@ -44,7 +44,7 @@ class A2C(Algorithm):
         out = self.policy_net.apply(params, batch.obs)
         log_prob = self.dist.log_prob(out, batch.action)
         entropy = masked_mean(self.dist.entropy(out), batch.mask)
-        pg = -masked_mean(log_prob * jax.lax.stop_gradient(batch.advantage), batch.mask)
+        pg = -masked_mean(log_prob * batch.advantage, batch.mask)
         return pg - beta * entropy, {"policy_loss": pg, "entropy": entropy}
 
     def update(self, policy_params, algo_state, batch: PolicyBatch, iteration):

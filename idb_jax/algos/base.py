@@ -12,7 +12,7 @@ class PolicyBatch(NamedTuple):
     obs: jax.Array  # [..., obs_size], normalized
     action: jax.Array  # [...] or [..., action_size]
     log_prob: jax.Array  # [...], under the policy that collected the batch
-    advantage: jax.Array  # [...], return-to-go minus baseline, 0 where masked
+    advantage: jax.Array  # [...], return-to-go minus baseline, 0 where masked; a constant
     mask: jax.Array  # [...]
 
 

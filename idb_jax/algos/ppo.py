@@ -60,8 +60,9 @@ class PPO(A2C):
         log_ratio = self.dist.log_prob(out, batch.action) - batch.log_prob
         ratio = jnp.exp(log_ratio)
         clipped = jnp.clip(ratio, 1.0 - self.clip, 1.0 + self.clip)
-        advantage = jax.lax.stop_gradient(batch.advantage)
-        pg = -masked_mean(jnp.minimum(ratio * advantage, clipped * advantage), batch.mask)
+        pg = -masked_mean(
+            jnp.minimum(ratio * batch.advantage, clipped * batch.advantage), batch.mask
+        )
         entropy = masked_mean(self.dist.entropy(out), batch.mask)
         metrics = {
             "policy_loss": pg,

@@ -180,7 +180,7 @@ class MetaBaseline(TimedInputs, Baseline):
             (self.unadapted(state.params, batch.obs) - batch.returns) ** 2, batch.mask
         )
         metrics = {"value_loss": loss, "meta_value_loss_unadapted": pre}
-        return jax.lax.stop_gradient(values), ValueState(params, opt_state), metrics
+        return values, ValueState(params, opt_state), metrics
 
 
 class MetaHeadBaseline(MetaBaseline):
