@@ -24,6 +24,8 @@ import pytest  # noqa: E402
 
 import envs.mjx.physics  # noqa: E402, F401
 from idb_jax import TrainConfig  # noqa: E402
+from idb_jax.baselines import BaselineBatch  # noqa: E402
+from idb_jax.returns import batch_returns  # noqa: E402
 
 COMPILES = []
 jax.monitoring.register_event_duration_secs_listener(
@@ -79,9 +81,6 @@ def trainer_batch(trainer, state, key):
     """The trajectories ``Trainer.iteration`` collects from ``state`` with ``key`` as its
     collect key (the second half of ``split(state.key)``), and the batch its baseline fits
     (``test_trainer`` checks that it is the trainer's)."""
-    from idb_jax.baselines import BaselineBatch
-    from idb_jax.returns import batch_returns
-
     k_inputs, k_roll, k_fit = jax.random.split(key, 3)
     inputs, index = trainer.training_inputs(state, k_inputs)
     traj = trainer.collect(state, inputs, k_roll)
