@@ -102,8 +102,3 @@ def placement(
         stacklevel=2,
     )
     return Placement(None, None)
-
-
-# trainer.py's name for ``Placement`` until trainer.py (another branch) imports that name; no
-# other module uses it
-Plan = Placement

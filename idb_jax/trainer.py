@@ -50,7 +50,7 @@ from idb_jax.rollout import (
     rollout_inputs,
     rollout_test_inputs,
 )
-from idb_jax.sharding import Plan
+from idb_jax.sharding import Placement
 from idb_jax.sweep import with_values
 
 
@@ -68,14 +68,14 @@ class TrainState:
 class Trainer:
     """Pure functions of a run's configuration; ``idb_jax.train`` drives them.
 
-    ``placement`` (an ``idb_jax.sharding.Plan``) says where the rollouts of an iteration run:
+    ``placement`` (an ``idb_jax.sharding.Placement``) says where the rollouts of an iteration run:
     by default on one device; ``train`` gives its trainer the plan of its devices through
     ``with_placement``.
     """
 
-    def __init__(self, cfg: TrainConfig, placement: Plan | None = None):
+    def __init__(self, cfg: TrainConfig, placement: Placement | None = None):
         self.cfg = cfg
-        self.placement = Plan(None, None) if placement is None else placement
+        self.placement = Placement(None, None) if placement is None else placement
         self.env = cfg.make_env()
         self.env_params = self.env.default_params
         early = self.env.may_end_early if cfg.early_exit is None else cfg.early_exit
@@ -103,7 +103,7 @@ class Trainer:
         copies made from it."""
         return self._traces[0]
 
-    def with_placement(self, placement: Plan) -> Trainer:
+    def with_placement(self, placement: Placement) -> Trainer:
         """This trainer with its rollouts placed by ``placement``; itself if they already are."""
         if placement == self.placement:
             return self

@@ -1,43 +1,16 @@
 """``meta``: the MAML meta value network of Algorithm 1; ``meta_head``: ours, Algorithm 1 plus a
-per-step bias that the inner loop fits exactly (``step_head``; not the paper's method).
+per-step bias that the inner loop fits exactly (not the paper's method).
 
-For each input sequence ``z`` and its ``k`` rollouts (vmapped over the ``n`` sequences):
-
-* line 5: adapt the meta parameters on the first k/2 rollouts with ``inner_steps`` plain
-  SGD steps, ``theta_1 = theta - alpha * grad L_{1:k/2}[V_theta]``;
-* line 6: the baseline of rollouts k/2..k is ``V_{theta_1}``;
-* lines 7-8: the same with the halves swapped, giving the baseline of the first half;
-* line 10: ``theta <- theta - beta * grad(L_{k/2:k}[V_{theta_1}] + L_{1:k/2}[V_{theta_2}])``,
-  the MAML gradient through the inner loop (full second order, or first order with
-  ``first_order=True``), applied with Adam at the meta learning rate.
-
-A rollout's baseline comes from parameters adapted on the *other* half only, so it never sees
-that rollout's rewards or actions (Theorem 1 holds). The inner loss ``L_T[V]`` is the mean
-squared error against the return-to-go over the valid steps; with ``inner_sample_steps`` it
-uses that many randomly chosen steps per rollout instead of all of them (the outer loss and the
-baseline values always use every step). The paper writes ``L_T`` as a sum and adapts at 1e-4;
-we use the mean, whose step size does not depend on how many steps a rollout has, and a
-default inner learning rate of 1e-2 (see ``TrainConfig.inner_learning_rate`` for why).
-
-``meta_head`` (``step_head=True``), our extension: the meta value network has a per-step output
-bias, ``V(s_t) = f(s_t) +
-c[t]``, and the inner loop adapts the two parts as each is best adapted: ``f`` with the SGD
-steps above (on ``G_t - c[t]``), then ``c`` exactly, as the minimizer of the inner loss plus a
-ridge penalty ``lambda sum_t (c[t] - c_0[t])^2`` that pulls it to the meta-learned profile
-``c_0``:
-
-    c_1[t] = c_0[t] + sum_j (G_jt - c_0[t] - f_1(s_jt)) / (valid rollouts at t + lambda)
-
-over the adapting half. ``c_0`` (the profile common to all inputs) and ``log lambda`` (how
-many rollouts' worth of evidence the profile counts for, from ``head_strength``) are
-meta-learned with the network.
-That per-step part is what varies most from one input sequence to the next (a burst of
-large jobs at step 300 raises every return-to-go before it), and a handful of SGD steps on a
-network of the observation cannot move it: the mean loss gives each step's share of it a
-1/T-sized gradient. The exact solve keeps Theorem 1: ``c_1`` reads only the adapting half.
-With two rollouts per half and ``lambda`` near 0.1 the head puts a weight of about 0.95 on the
-adapting half's mean residual at each step, so ``meta_head`` works much like ``group`` on top of
-a state network; ``group_residual`` is that control without any meta-learning.
+Algorithm 1, per input sequence and its ``k`` rollouts (vmapped over the sequences): line 5
+adapts the meta parameters on the first k/2 rollouts with ``inner_steps`` plain SGD steps;
+line 6 gives the other half its baseline from them; lines 7-8 swap the halves; line 10 is the
+MAML gradient through the inner loop (second order, or ``first_order``), applied with Adam. A
+rollout's baseline comes from parameters adapted on the other half only, so Theorem 1 holds.
+The inner loss is a mean (the paper's is a sum), at an inner rate of 1e-2 (the paper's 1e-4;
+``TrainConfig.inner_learning_rate`` says why). ``meta_head`` adds a per-step output bias that
+the inner loop solves in closed form, so that it works much like ``group`` on top of a state
+network (``group_residual`` is that control without meta-learning). The derivation, and why
+the head helps: docs/DESIGN.md, "idb_jax/baselines/meta.py".
 """
 
 from __future__ import annotations
