@@ -82,7 +82,7 @@ if not __package__:  # run by path: the repository root on sys.path
 from envs import grid_world
 from envs.heuristics import coin_flip
 from idb_jax import TrainConfig, Trainer, config
-from idb_jax.baselines import BaselineBatch, make_baseline
+from idb_jax.baselines import make_baseline
 from idb_jax.baselines.base import (
     explained_variance,
     input_explained_variance,
@@ -90,7 +90,7 @@ from idb_jax.baselines.base import (
 )
 from idb_jax.keys import train_key
 from idb_jax.ops import masked_mean
-from idb_jax.returns import batch_returns, discounted_returns
+from idb_jax.returns import discounted_returns
 from idb_jax.rollout import rollout
 from idb_jax.trainer import TrainState
 
@@ -145,14 +145,8 @@ class Probe:
         """The trajectories ``Trainer.iteration`` collects with ``key`` as its collect key, from
         the pool's inputs or fresh ones, and the batch its baseline fits."""
         state = ps.train.replace(input_pool=ps.pool if on_pool else None)
-        trainer = self.driver
-        k_inputs, k_roll, k_fit = jax.random.split(key, 3)
-        inputs, index = trainer.training_inputs(state, k_inputs)
-        traj = trainer.collect(state, inputs, k_roll)
-        returns = batch_returns(traj.reward / trainer.reward_scale, traj.mask, trainer.cfg.gamma)
-        obs = state.obs_stats.normalize(traj.obs)
-        features = trainer.input_features(inputs)
-        return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_fit)
+        traj, _, batch = self.driver.collect_batch(state, key)
+        return traj, batch
 
     def fit(self, ps: ProbeState, train_policy: bool) -> ProbeState:
         """One iteration: collect the two streams' batches, update every baseline on its own,

@@ -201,19 +201,28 @@ class Trainer:
         """``env.input_features`` of each input sequence, ``[n, T, F]``."""
         return jax.vmap(lambda z: self.env.input_features(z, self.env_params))(inputs)
 
+    def collect_batch(
+        self, state: TrainState, key: jax.Array
+    ) -> tuple[Trajectory, jax.Array, BaselineBatch]:
+        """What one iteration collects with ``key`` (its collect key): the trajectories, their
+        rewards scaled once (for the returns and GAE), and the batch the baseline fits."""
+        k_inputs, k_roll, k_fit = jax.random.split(key, 3)
+        inputs, index = self.training_inputs(state, k_inputs)
+        traj = self.collect(state, inputs, k_roll)
+        reward = traj.reward / self.reward_scale
+        returns = batch_returns(reward, traj.mask, self.cfg.gamma)
+        obs = state.obs_stats.normalize(traj.obs)
+        features = self.input_features(inputs)
+        return traj, reward, BaselineBatch(obs, returns, traj.mask, features, index, k_fit)
+
     def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """One iteration of the paper's loop (Algorithm 1, lines 3-10, for ``n`` input sequences
         at once): collect, returns, baseline fit, advantages, policy update, metrics. The values
         are those of the baseline's state before this batch (Theorem 1's order)."""
         cfg = self.cfg
         key, k_collect = jax.random.split(state.key)
-        k_inputs, k_roll, k_fit = jax.random.split(k_collect, 3)
-        inputs, index = self.training_inputs(state, k_inputs)
-        traj = self.collect(state, inputs, k_roll)
-        reward = traj.reward / self.reward_scale  # the one scaling, for returns and GAE
-        returns = batch_returns(reward, traj.mask, cfg.gamma)
-        obs = state.obs_stats.normalize(traj.obs)
-        batch = BaselineBatch(obs, returns, traj.mask, self.input_features(inputs), index, k_fit)
+        traj, reward, batch = self.collect_batch(state, k_collect)
+        obs, returns = batch.obs, batch.returns
         values, baseline_state, baseline_metrics = self.baseline.fit(state.baseline_state, batch)
         values = jax.lax.stop_gradient(values)  # the one stop-gradient: b_t is a constant
         advantage = advantages(reward, returns, values, traj.mask, cfg.gamma, cfg.gae_lambda)

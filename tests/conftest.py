@@ -24,8 +24,6 @@ import pytest  # noqa: E402
 
 import envs.mjx.physics  # noqa: E402, F401
 from idb_jax import TrainConfig  # noqa: E402
-from idb_jax.baselines import BaselineBatch  # noqa: E402
-from idb_jax.returns import batch_returns  # noqa: E402
 
 COMPILES = []
 jax.monitoring.register_event_duration_secs_listener(
@@ -81,13 +79,8 @@ def trainer_batch(trainer, state, key):
     """The trajectories ``Trainer.iteration`` collects from ``state`` with ``key`` as its
     collect key (the second half of ``split(state.key)``), and the batch its baseline fits
     (``test_trainer`` checks that it is the trainer's)."""
-    k_inputs, k_roll, k_fit = jax.random.split(key, 3)
-    inputs, index = trainer.training_inputs(state, k_inputs)
-    traj = trainer.collect(state, inputs, k_roll)
-    returns = batch_returns(traj.reward / trainer.reward_scale, traj.mask, trainer.cfg.gamma)
-    obs = state.obs_stats.normalize(traj.obs)
-    features = trainer.input_features(inputs)
-    return traj, BaselineBatch(obs, returns, traj.mask, features, index, k_fit)
+    traj, _, batch = trainer.collect_batch(state, key)
+    return traj, batch
 
 
 _CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
