@@ -1,32 +1,10 @@
 """TRPO (Schulman et al. 2015) as in OpenAI baselines' ``trpo_mpi``: one trust-region step a batch.
 
-The paper's algorithm for the MuJoCo environments (section 6.1; experiment details: max KL
-``delta = 0.01``, GAE off). Maximize the surrogate ``L(theta) = mean_t[pi_theta(a_t | s_t) /
-pi_old(a_t | s_t) * A_t]`` over the valid steps subject to ``mean_t[KL(pi_old(. | s_t) ||
-pi_theta(. | s_t))] <= delta`` (the TRPO objective and constraint of the appendix on TRPO, whose
-theorem shows that any input-dependent baseline in ``A_t = G_t - b_t`` leaves the maximizer
-unchanged). The step: the natural-gradient direction ``s = F^-1 g`` by conjugate gradient, with
-``g`` the surrogate's gradient and ``F`` the Hessian of the mean KL at the old parameters (the
-Fisher information, plus damping), scaled to the edge of the trust region, ``sqrt(2 delta /
-s^T F s) * s``; then a backtracking line search takes the first fraction ``ratio^i`` of that step
-that improves the surrogate and keeps the KL within ``delta``, and no step if none does.
-Unlike ``trpo_mpi`` (which accepts up to ``1.5 delta``) the bound is ``delta`` itself, as in the
-paper's constraint.
-
-As in ``trpo_mpi``, which computes them on every 5th step of the batch, the Fisher-vector
-products average over a subset of the steps (``fisher_steps``): ``1 / trpo_fisher_every`` of
-the batch's step slots, holding every valid step while no more than that many are valid (a
-walker that falls after 20 of 1000 steps), else that many valid steps evenly spaced over the
-batch. The conjugate gradient, most of an update's cost, then costs that fraction; the gradient
-and the line search use every valid step.
-
-Early in a walker's training most of a batch's step slots are padding (a walker falls after
-20 of 1000 steps), and every pass over the slots costs the same whatever the mask. With
-``trpo_chunk_steps`` (the default) the update's passes go through the valid steps alone: they
-are gathered to the front of the batch and visited in chunks of that many steps by a loop
-that stops after the last chunk holding one, so that an update costs the steps taken, not the
-slots. The sums are the same up to floating-point order (``tests/test_algos.py``);
-``trpo_chunk_steps=None`` keeps the single pass over every slot.
+The paper's algorithm for the MuJoCo environments (max KL ``delta = 0.01``, GAE off): a
+natural-gradient step by conjugate gradient, scaled to the trust region's edge, then a
+backtracking line search that keeps the KL within ``delta`` itself (``trpo_mpi`` accepts 1.5
+``delta``). docs/CONFIG.md ("TRPO") gives the objective, the step and the two speed settings,
+``trpo_fisher_every`` and ``trpo_chunk_steps``.
 """
 
 from __future__ import annotations
