@@ -1,37 +1,10 @@
 """The input-driven environment interface: what every environment of ``envs`` implements.
 
-An input-driven environment is a pure, stateless object in the style of gymnax: its parameters
-and state are ``flax.struct`` dataclasses (pytrees), so ``reset`` and ``step`` jit and vmap,
-including over parameters. What sets it apart from a gymnax environment is that the exogenous
-input sequence ``z`` (paper, Definition 1) is explicit data: ``sample_inputs`` draws one, and
-``reset(key, params, inputs)`` starts an episode that replays it. The same ``z`` can drive any
-number of rollouts (input repeatability, paper section 5), which is what the input-dependent
-baselines need.
-
-The contract, in full (the methods of ``InputDrivenEnv`` below):
-
-- ``make_params(**overrides)`` builds and validates the parameters on the host (a bad value
-  raises ``ValueError`` naming the field); ``envs.make(name, **overrides)`` calls it.
-- ``sample_inputs(key, params)`` draws one input sequence ``z``, a pytree whose leading axis is
-  time; ``test_inputs(key, params, num)`` gives ``num`` of them batched, for testing.
-- ``reset(key, params, inputs) -> (obs, state)`` and ``step(key, state, action, params) ->
-  (obs, state, reward, done, info)``: ``obs`` is a flat float32 vector of
-  ``observation_size(params)``; ``action`` an int32 scalar below ``num_actions(params)``
-  (``discrete``) or a float32 vector of ``action_size(params)``; ``reward`` a float32 scalar,
-  the environment's own (agents scale returns with the ``reward_scale`` hint, which
-  ``reward_scale_problem`` says is off for extreme parameters); ``done`` a
-  bool; ``info`` a dict of arrays of fixed shapes.
-- An episode takes at most ``episode_length(params)`` steps (a static int); it may end earlier
-  only if ``may_end_early``. ``step`` never auto-resets: after ``done`` it keeps returning
-  ``done=True``, a zero reward and the final observation.
-- ``input_features(inputs, params)`` is ``f32[episode_length, F]``, what an input-dependent
-  baseline (never the policy) may read of ``z``.
-- ``input_data(params)`` names the files the inputs are read from and their fingerprints
-  (none by default; ``abr``'s trace folders), which a run records so that a resume on other
-  data is refused.
-- ``nan_reward_cause(params)``: why the rewards can be NaN by design (``load_balance``: a
-  server outgrew its ring of far bookings), which the trainer says when it stops on a NaN
-  return; None by default.
+A pure, stateless gymnax-style environment whose exogenous input sequence ``z`` is explicit
+data: ``sample_inputs`` draws one and ``reset(key, params, inputs)`` replays it, so the same
+``z`` can drive any number of rollouts. ``step`` never auto-resets: after ``done`` it keeps
+returning ``done=True``, a zero reward and the final observation. The full contract, method
+by method: docs/ENVS.md, "The contract".
 """
 
 from __future__ import annotations

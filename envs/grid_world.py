@@ -1,17 +1,9 @@
 """The 1D grid world of appendix A, with its closed-form value function and variances.
 
-A walker at integer position ``s_t`` picks ``a_t`` in {-1, +1} (action index 0 or 1); an
-exogenous i.i.d. input ``z_t``, uniform on {-1, +1}, perturbs it:
-``s_{t+1} = s_t + a_t + z_t`` and ``r_t = a_t + z_t``. Episodes last ``horizon`` steps.
-
-Observation: ``(position, fraction of the horizon left)``. The second entry is there because
-with a finite horizon the value of a state depends on the steps left; without it no
-state-dependent baseline could be a function of the observation.
-
-The closed forms below are for the policy appendix A analyses, ``pi(a=+1) = sigmoid(theta)``,
-whose score is ``d/dtheta log pi(a) = (a - E[a]) / 2`` at theta = 0, i.e. ``a / 2``. With a
-finite horizon ``H`` the appendix's infinite sums become finite ones, derived in
-``pg_variance``; as ``H -> inf`` they reach the paper's ``Var(a) Var(z) / (4 (1 - g^2)^2)``.
+``s_{t+1} = s_t + a_t + z_t``, ``r_t = a_t + z_t``, with actions and inputs in {-1, +1}; the
+closed forms are for the appendix's policy ``pi(a=+1) = sigmoid(theta)`` at a finite horizon
+(``pg_variance`` derives them). The observation and the closed forms' assumptions:
+docs/ENVS.md, ``grid_world_1d``.
 """
 
 from __future__ import annotations
@@ -55,7 +47,7 @@ class GridWorldState:
 
 
 class GridWorld1D(InputDrivenEnv):
-    """``grid_world_1d``; see the module docstring."""
+    """``grid_world_1d``; docs/ENVS.md has its dynamics."""
 
     discrete = True
     name = "grid_world_1d"

@@ -1,27 +1,10 @@
 """Load balancing over heterogeneous servers (paper section 3 and appendix J).
 
-Jobs arrive in continuous time; each arrival is one decision: the agent sends the job to one of
-``num_servers`` FIFO servers, which serve without preemption, a job of size ``s`` taking
-``s / rate`` time units on its server. The exogenous input sequence is the list of jobs,
-``Inputs(arrival_time, job_size)``; sampling it (Poisson arrivals, Pareto sizes) is separate
-from simulating it, so recorded or hand-made job lists replay exactly.
-
-Reward of a step: minus the integral of the number of jobs in the system from this arrival to
-the next one. The step that assigns the last job drains the system, so an episode's return is
-minus the total completion time, ``-sum_j (completion_j - arrival_j)``.
-
-Observation: ``(incoming job size, work left at each server)``, work in size units.
-
-Registered as ``load_balance`` (10 servers with rates ``linspace(0.15, 1.05, 10)``, mean gap 55,
-Pareto sizes with scale 100 and shape 1.5: load 300 / 55 / 6.0, about 0.91) and
-``load_balance_2`` (the section-3 example: two servers of rate 1 and mean gap 300 / 1.8, load
-0.9).
-
-The step is exact in float32 and costs O(num_servers + log num_jobs) whatever the queues hold:
-a job's completion time is fixed when it is assigned (FIFO, no preemption), so it is booked in
-the interval between two arrivals in which it finishes, in a calendar of ``window`` intervals
-and, past it, in its server's ring of ``max_queue`` far bookings. docs/DESIGN.md derives the
-reward from the bookings and explains the calendar, the rings and the float32 arithmetic.
+Each job arrival is one decision: send it to one of ``num_servers`` FIFO servers. The input
+sequence is the job list, ``Inputs(arrival_time, job_size)``, so recorded job lists replay
+exactly; a step's reward is minus the jobs-in-system integral up to the next arrival.
+Dynamics, observation and the registered settings: docs/ENVS.md; the exact O(K + log N) step
+(calendar, far-booking rings, float32): docs/DESIGN.md.
 """
 
 from __future__ import annotations
@@ -161,7 +144,7 @@ def _count_dtype(num_jobs: int) -> jnp.dtype:
 
 
 class LoadBalance(InputDrivenEnv):
-    """``load_balance`` and ``load_balance_2``; see the module docstring."""
+    """``load_balance`` and ``load_balance_2``; docs/ENVS.md has its dynamics."""
 
     discrete = True
     name = "load_balance"
