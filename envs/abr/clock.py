@@ -1,25 +1,9 @@
 """The trace clock: where in the trace a download ends, exactly and cheaply.
 
-The trace clock is a ``TracePosition``: a sample index, the seconds already spent in that sample
-and a count of whole periods. At reset, once per input sequence, the env sums the payload bytes
-over one period (``Link.cum_bytes``: the running total before each sample, beside the sample
-start times; ``make_link``). A download of ``b`` bytes (``download``) ends where the running
-total reaches the bytes delivered from the period's start to the current position plus ``b``:
-whole periods are counted off arithmetically, a binary search over the running total finds the
-sample in which the rest completes (necessarily one of positive rate: outages are stepped
-over), and the time into that sample is what is left over its rate. Idle time (the RTT, the
-wait while the buffer is full) is placed the same way by a search over the sample starts
-(``idle``, ``_place``); a chunk's wait and the next request's RTT are one stretch of idle time.
-A step thus costs two O(log trace length) searches, however slow the link and however many
-times the trace wraps.
-
-Offsets within a sample are small, idle time is searched relative to the current sample's
-start, and the running totals are two-float sums (``hi + lo``, added with ``TwoSum``), so what
-is left for the final sample is as precise as the download's own bytes wherever in the period
-it happens: each step rounds trace time by only ~1e-6 s in float32, however long the session
-(time is never one growing float). Over a 490-chunk episode a float64 simulation of the same
-trace and actions agrees to ~1e-4 s, ~1e-3 s where a jump in bandwidth amplifies the rounding
-(``tests/test_abr.py``).
+A ``TracePosition`` (sample, seconds into it, whole periods) moves by two O(log trace length)
+searches a step over per-period running totals of the bytes, kept as two-float sums so that
+float32 stays precise however long the session. The derivation: docs/DESIGN.md,
+"``envs/abr/clock.py``".
 """
 
 from __future__ import annotations
@@ -35,7 +19,7 @@ _BLOCK = 32  # entries per block of the two-stage search over a trace's samples 
 
 @struct.dataclass
 class Link:
-    """What the link can deliver over one period of the trace (see this module's docstring).
+    """What the link can deliver over one period of the trace (docs/DESIGN.md, the trace clock).
 
     ``cum_bytes[i]`` is the payload delivered from the period's start to the start of sample
     ``i``, as an unevaluated sum of two floats ``hi + lo`` (``hi`` the sum rounded, ``lo`` what

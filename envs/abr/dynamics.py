@@ -1,31 +1,9 @@
 """One step of the ``abr`` environment: downloading a chunk, and its reward.
 
-For a chunk of ``b`` bytes at bitrate ``r`` (Pensieve's simulator, with the choices below):
-
-1. The request waits ``link_rtt_s`` (80 ms, Pensieve's ``LINK_RTT``) of trace time, during which
-   no payload flows; then the ``b`` bytes flow at ``bandwidth * packet_payload_portion`` (0.95,
-   Pensieve's ``PACKET_PAYLOAD_PORTION``). ``download_time = link_rtt_s + transfer time``.
-   Pensieve adds the RTT to the delay without moving its trace clock; here the trace clock is
-   the wall clock, so the RTT's time passes on the trace. Set ``link_rtt_s=0`` and
-   ``packet_payload_portion=1`` for the bare model, in which a chunk's download takes its
-   bytes over the bandwidth and nothing more.
-2. ``rebuffer = max(download_time - buffer, 0)``; ``buffer = max(buffer - download_time, 0) +
-   chunk_duration_s``.
-3. A buffer above ``buffer_cap_s`` (40 s) makes the client wait before its next request until
-   the buffer is back at the cap: ``sleep = buffer - buffer_cap_s``. The video plays on while
-   the client waits (``buffer -= sleep``, no rebuffering) and the trace clock advances by
-   ``sleep``: the bandwidth of that time goes unused. Pensieve waits in ticks of 0.5 s
-   (``DRAIN_BUFFER_SLEEP_TIME``), ``sleep = ceil(excess / 0.5) * 0.5``, leaving the buffer up to
-   0.5 s below the cap: ``drain_quantum_s=0.5`` does that. The default, 0, keeps the episode a
-   continuous function of the trace, so float32 rounding cannot flip a whole tick.
-4. Reward (linear QoE, Pensieve section 5.1): ``r_mbps - rebuffer_penalty * rebuffer -
-   smoothness_penalty * |r_mbps - previous r_mbps|``, with penalties 4.3 and 1 and no change
-   penalty on the first chunk.
-
-There is no multiplicative delay noise (Pensieve's training simulator draws one per chunk): the
-episode is a deterministic function of the input sequence and the actions, which is what input
-repeatability means. Where in the trace each download ends is ``envs.abr.clock``'s business.
-``ABR.step`` steps through ``transition``, and so does the oracle MPC (``heuristics.py``).
+``transition`` is the env's step (an RTT, the download, the wait while the buffer is full,
+the linear-QoE reward), shared by ``ABR.step`` and the oracle MPC; it adds no delay noise, so
+an episode replays exactly. The four steps, and where they depart from Pensieve's simulator:
+docs/ENVS.md, "``abr``", "One step".
 """
 
 from __future__ import annotations
@@ -63,7 +41,7 @@ def transition(
     last_bitrate: jax.Array,
     bitrate: jax.Array,
 ) -> Transition:
-    """One step's dynamics and reward (the module docstring, steps 1 to 4), from the trace
+    """One step's dynamics and reward (steps 1 to 4 of docs/ENVS.md, "One step"), from the trace
     clock at the end of the last download, the wait still due (``idle_s``), the buffer, the
     chunk index and the last bitrate. ``ABR.step`` steps through it, and so does the oracle MPC
     (``heuristics.py``, which plans with the true future of the trace), in its two halves."""

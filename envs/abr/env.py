@@ -1,5 +1,6 @@
 """The ``abr`` environment: ``make_params``, the input traces, ``reset`` and ``step`` (the
-contract: ``envs.abr``; one step's dynamics and reward: ``envs.abr.dynamics``)."""
+contract: docs/ENVS.md, "``abr``"; one step's dynamics and reward: ``envs.abr.dynamics``).
+"""
 
 from __future__ import annotations
 
@@ -119,7 +120,7 @@ def _train_folders(
 
 
 class ABR(InputDrivenEnv):
-    """``abr``; the contract is ``envs.abr``'s docstring, one step ``envs.abr.dynamics``'."""
+    """``abr``; its dynamics, observation and reward: docs/ENVS.md, "``abr``"."""
 
     discrete = True
     name = "abr"

@@ -1,25 +1,9 @@
 """Heuristic policies of ``abr``: buffer-based (BBA), BOLA, rate-based (RB), fastMPC, robustMPC,
 and the oracle MPC, an upper reference that sees the future of the trace.
 
-Each has ``envs.heuristics``' signature, ``policy(key, obs, state, params) -> action``, and reads
-the env state (buffer, throughput history), as Pensieve's baselines read their simulator's.
-``HEURISTICS`` names them for ``envs.heuristics.for_env("abr")``.
-
-=================  =============================================================================
-``buffer_based``   BBA (Huang et al. 2014) as in Pensieve: the bitrate index linear in the buffer
-                   between a 5 s reservoir and a 10 s cushion.
-``bola``           BOLA-BASIC (Spiteri et al. 2016) as dash.js's ``BolaRule`` decides from the
-                   buffer: ``argmax_m (V (u_m + gamma_p) - buffer) / S_m`` (``make_bola``).
-``rate_based``     the highest bitrate below the harmonic mean of the last 5 throughputs.
-``fast_mpc``       MPC (Yin et al. 2015): the best 5-chunk plan at the harmonic-mean prediction.
-``robust_mpc``     the same at that prediction divided by ``1 + max error`` of the last 5.
-``oracle_mpc``     the best 5-chunk plan under the env's own dynamics on the true future trace:
-                   an ORACLE (it reads the input), no deployable policy; tables exclude it from
-                   the best heuristic (``envs.heuristics.is_oracle``).
-=================  =============================================================================
-
-The MPCs share ``mpc_plan_values``/``mpc_choice`` (a constant throughput over the horizon); the
-oracle steps every plan through ``envs.abr.dynamics.transition``, the env's own step.
+Each has ``envs.heuristics``' signature and reads the env state, as Pensieve's baselines read
+their simulator's; ``HEURISTICS`` names them for ``envs.heuristics.for_env("abr")``. What each
+decides: docs/ENVS.md, "ABR heuristics".
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """What a policy does in each ABR session: the per-session table of QoE, bitrate, rebuffering
 and switches, from the actions and rewards of any rollout (``idb_jax.rollout.Trajectory``).
 
-The rebuffering time is read back from the reward, which is linear in it (``dynamics.py``, step 4):
-``rebuffer_s = (r_mbps - smoothness_penalty * |change| - reward) / rebuffer_penalty``, exact
-up to float32 rounding (``tests/test_abr.py`` checks it against the step's ``info``).
+The rebuffering time is read back from the reward, which is linear in it (docs/ENVS.md, "One
+step", step 4): ``rebuffer_s = (r_mbps - smoothness_penalty * |change| - reward) /
+rebuffer_penalty``, exact up to float32 rounding (``tests/test_abr.py`` checks it against the
+step's ``info``).
 """
 
 from __future__ import annotations

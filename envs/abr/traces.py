@@ -1,37 +1,9 @@
-"""Bandwidth traces: the ``Inputs`` of ``abr``, reading them from files, and the trace sets
-(docs/ABR_TRACES.md says it all at more length).
+"""Bandwidth traces: the ``Inputs`` of ``abr``, reading them from files, and the trace sets.
 
-A trace folder (``trace_dir``; default: the 80 bundled Norway HSDPA traces, ``envs/data/abr``)
-holds traces in Pensieve's text format, one ``time_seconds throughput_mbps`` line per sample,
-every non-hidden file one trace (a file that is not UTF-8 text is refused naming it; a
-subfolder is not read, with a ``TraceFolderWarning`` naming it): times in seconds (strictly
-increasing, any origin; shifted to start at 0), bandwidth in Mbps (>= 0; 0 is an outage). A
-trace is piecewise constant: sample ``i`` holds until the next time stamp and the last one for
-1 s (``last_sample_s``: ``hold_last_sample``), then it repeats. Traces sampled at any rate,
-every 1 s, every 5 s or irregularly (as the Norway traces are), are read exactly as written: no
-resampling, a download integrates the samples it spans (``clock.py``); ``resample_trace``
-puts a very dense trace on a coarser grid, the bytes of each window kept.
-
-In file-name order, every fifth trace (indices 4, 9, 14, ...) is the test set and the others
-the training set: 64 and 16 for the Norway traces (a folder of fewer than 5 traces serves all of
-them as both). ``test_trace_dir`` replaces the test set with every trace of another folder, e.g.
-a public trace set the policy never trained on; ``train_trace_dirs`` (with
-``train_trace_weights``) the training set with every trace of these folders, a draw picking a
-folder by weight and then one of its traces; traces of any length fit (the banks are padded to
-the longest trace of all the folders).
-
-A positive bandwidth sample is at least ``MIN_BANDWIDTH_MBPS`` (1 bit/s; float32 would lose
-far smaller ones), and one period of a trace delivers at least ``MIN_MBIT_PER_PERIOD``: a
-slower trace would take more repeats to download a video than the trace clock counts (int32
-periods, ``clock.py``). A folder's traces are read again whenever its files change
-(``trace_folder``: their fingerprint keys the cache of loaded folders).
-
-``input_source`` says what ``ABR.sample_inputs`` draws: ``"train"`` (a training trace,
-uniformly or by the folders' weights, from a uniform offset; ``sample_from_bank``), ``"test"``
-(the same from the test set) or ``"synthetic"`` (a fresh trace from a model fit to the training
-traces; ``envs.abr.synthetic``), for unlimited training inputs. ``ABR.test_traces(params)``
-gives the test set, ``ABR.test_inputs(key, params, num)`` the test sessions: ``num`` draws from
-it, or one session per trace (``test_sessions``, ``envs.abr.params.TEST_SESSIONS``).
+A trace is piecewise constant and read exactly as written, at any sampling rate (no
+resampling); every fifth trace of a folder is held out for testing unless other folders are
+given. The file format, the limits on samples, the training and test sets and
+``input_source``: docs/ABR_TRACES.md.
 """
 
 from __future__ import annotations
