@@ -1,37 +1,9 @@
 """A 7-DoF arm tracking a randomly moving target (paper section 6.1, appendix K), in MuJoCo.
 
-The arm is the one of Brax's bundled ``pusher.xml`` (the PR2-like 7-DoF arm of Gym's Pusher:
-shoulder pan, shoulder lift, upper-arm roll, elbow flex, forearm roll, wrist flex, wrist roll;
-no gravity, timestep 0.01 s), with the pusher's table, object and goal removed. Its motors keep
-their torque range (+-2) as gear 2 on commands in [-1, 1]. ``frame_skip = 5`` physics steps per
-decision (0.05 s). The hand is a site midway between the two fingertips; a mocap body (a red
-ball, no collisions) shows the target.
-
-Input process (appendix K). The target starts uniform in the box between the corners
-``(-0.1, -0.2, 0.5)`` and ``(0.4, 0.2, -0.5)``, i.e. ``x in [-0.1, 0.4], y in [-0.2, 0.2],
-z in [-0.5, 0.5]`` in the world frame, where the arm's shoulder sits at ``(0, -0.6, 0)`` as in
-the pusher. Each decision it takes an independent ``N(0, 0.1)`` step (standard deviation 0.1)
-per coordinate and is clipped back into that box (the paper bounds the target "within the arm's
-reach"). Clipping piles the walk up on the box's faces: it sits on each pair of faces 13-23% of
-the time. The box is nearly all within reach: solving the arm's inverse kinematics over a grid
-of the box, only the edges farthest from the shoulder (``y = 0.2`` with ``z = +-0.5``) lie
-beyond it, by up to 0.12 m at the corners ``(0.4, 0.2, +-0.5)``; along sampled target paths the
-target is out of reach by more than 1 cm 9% of the time, by more than 5 cm 4% of the time, and
-the unavoidable squared distance averages 3e-4. One input sequence is the path
-``Inputs(target: f32[episode_length, 3])``.
-
-Timing. Decision ``t`` observes ``target[t]``, which stays put during the decision; the reward
-is then ``-|hand - target[t]|^2 - ctrl_cost_weight * |action|^2`` with the hand where the
-decision left it (``ctrl_cost_weight = 0`` by default: the paper's reward is the negative
-squared distance alone). The next observation shows ``target[t + 1]``.
-
-Observation (23 floats): the seven joint angles and seven joint velocities, the hand position,
-the target position (``z_t``, observed: the MDP case of figure 3) and ``target - hand``.
-
-Episodes last ``episode_length = 1000`` decisions, without early termination; after that
-``step`` keeps returning ``done=True`` and reward 0.
-
-Reset: joint angles ``qpos0 + U[-0.1, 0.1]``, clipped to the joint ranges, at rest.
+The input is the target's path, a Gaussian random walk clipped to a box nearly all within the
+arm's reach; the reward is minus the squared distance from the hand to the observed target.
+The arm, the box and how much of it is out of reach, the timing of a decision, observation and
+reset: docs/ENVS.md.
 """
 
 from __future__ import annotations
@@ -112,7 +84,7 @@ def arm_mjcf() -> ET.Element:
 
 
 class Arm7DofTracking(physics.MuJoCoEnv):
-    """``arm7dof_tracking``; see the module docstring."""
+    """``arm7dof_tracking``; docs/ENVS.md has its dynamics."""
 
     discrete = False
     name = "arm7dof_tracking"

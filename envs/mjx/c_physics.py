@@ -1,40 +1,10 @@
 """MuJoCo's C engine behind the MuJoCo environments (``physics="c"``), for CPUs.
 
-MJX is written for accelerators; on a CPU MuJoCo's own C engine steps the same models many
-times faster at training's batch sizes (docs/RESULTS.md). ``CPhysics`` keeps the environments'
-contract (pure ``reset`` and ``step`` that jit and vmap, the state a pytree of fixed shapes) by
-calling the C engine from inside the compiled step through one host callback
-(``jax.pure_callback``):
-
-- one call per control step for the whole batch: every seed, input and rollout that the
-  surrounding ``vmap``s stack (``vmap_method="broadcast_all"``), so a training iteration stays
-  one compiled program with its rollouts under ``lax.scan``;
-- the batch is stepped by ``mujoco.rollout`` on ``threads`` C++ threads (default: the CPUs
-  this process may use); rollouts whose episode has ended are not stepped
-  (``step(active=...)``); per-rollout model parameters (the tiles' damping) go to one model
-  copy per distinct value in the batch;
-- the state is MuJoCo's own in float64 (``mjSTATE_FULLPHYSICS``: time, positions,
-  velocities, activations...), carried through JAX as pairs of uint32 (``CState.raw``) so that
-  float32 JAX loses none of it, together with the constraint solver's warm start;
-- the frames an environment reads (``Physics.frames``) are framepos sensors added to a copy of
-  the model, so they come out of the C loop too.
-
-The warm start matters: the Brax walker's solver stops after 4 iterations, so where it starts
-changes the result. A control step that starts it cold moves the fallen walker's joint
-velocities by up to 0.4 rad/s against MuJoCo stepped in one loop. ``mujoco.rollout`` takes a
-warm start but returns none, so the warm start of the next control step is MuJoCo's ``qacc``
-of the last physics step recovered from the velocities, ``(qvel_after - qvel_before) /
-timestep``: exact for undamped dofs, and off by the Euler integrator's implicit damping term for
-damped ones (measured on the walker: at most 2e-4 rad/s per control step against the loop's
-carried warm start, median 1e-15; ``tests/test_mjx_envs.py`` holds the comparison).
-
-What the callback costs: no ``jax.grad`` through the physics (the policy-gradient methods here
-never need it); ``"c"`` only where JAX computes on the CPU (``physics.resolve_physics``); the
-C threads compete with XLA's own for the cores; with the batch sharded over several (forced)
-CPU devices, XLA gathers it onto one device for the callback (one call for all shards, which
-the C threads then spread over the cores; it warns "Involuntary full rematerialization").
-MuJoCo's C engine resets a simulation that goes unstable (with a warning) where MJX would carry
-NaNs.
+``CPhysics`` steps the whole batch with ``mujoco.rollout`` on C++ threads through one
+``jax.pure_callback`` per control step, carrying MuJoCo's float64 state (and the solver's
+warm start) through JAX as uint32 pairs, so ``reset`` and ``step`` stay pure, jittable and
+vmappable. What the callback costs (no ``jax.grad``, CPU only, shared cores): docs/ENVS.md,
+"Physics backends"; why and how the warm start is carried: docs/DESIGN.md.
 """
 
 from __future__ import annotations

@@ -1,46 +1,9 @@
 """HalfCheetah running over floating tiles of random buoyancy (paper section 6.1, appendix K).
 
-The cheetah is Brax's bundled ``half_cheetah.xml`` (timestep 0.01 s, six motors), stepped
-``frame_skip = 5`` physics steps per decision (0.05 s). Its path is a row of ``num_tiles =
-50`` floating tiles (the "piers" of the paper, extended from 10 to 50 as in appendix K), built
-on the host when the environment is made:
-
-- tile ``i`` is a 1 m x 0.6 m x 0.1 m box spanning ``x in [first_tile_x + i, first_tile_x + i
-  + 1]`` (1 cm gaps), ``first_tile_x = -2``, so the cheetah starts on tiles 1 and 2 with two
-  tiles behind it and 48 ahead;
-- each tile (1 kg) rides on its own vertical slide joint with a spring of stiffness 1000 N/m
-  that holds its top at the water line ``z = 0`` at rest (the spring's rest length cancels
-  the tile's weight). The cheetah (14 kg) sinks a tile by about 0.07 m per 70 N, and an
-  unloaded tile bobs at about 5 Hz;
-- the joint's damping is tile ``i``'s buoyancy damping, ``damping_scale * damping[i]``
-  (N s/m; ``damping_scale = 1``). Undamped tiles keep bobbing after the cheetah leaves them,
-  and the cheetah's strides pump energy into them; damped ones settle;
-- a solid sea bed (the Brax floor plane, lowered) lies at ``z = -1``; a cheetah that runs off
-  either end of the pathway drops onto it and runs on there.
-
-Input process (appendix K): ``damping[i] ~ U[0, 10]`` independently per tile; one input
-sequence is ``Inputs(damping: f32[num_tiles])``. The damping enters the model's parameters per
-rollout (``Physics.step(dof_damping=...)`` inside ``reset`` and ``step``: ``mjx.Model.replace``
-under MJX, each host thread's own model copy under the C engine), so rollouts with different
-dampings batch under one ``vmap`` with one compiled program.
-
-Observation (17 floats, the standard HalfCheetah one): the cheetah's ``qpos[1:]`` (torso
-height offset, torso angle, six joint angles) and its nine joint velocities. Nothing about the
-tiles is observed: the damping is hidden (a POMDP, figure 3).
-
-Action: six motor commands in [-1, 1] (MuJoCo clamps to the ``ctrlrange``).
-
-Reward (standard HalfCheetah coefficients, as in Gym and Brax): ``forward_reward_weight *
-x_velocity - ctrl_cost_weight * |action|^2`` with weights 1.0 and 0.1, ``x_velocity`` being the
-torso's x displacement over the decision divided by 0.05 s; the control cost is taken on the
-action as given. No early termination: episodes last ``episode_length = 1000`` decisions;
-after that ``step`` keeps returning ``done=True`` and reward 0.
-
-Reset: the cheetah's ``qpos`` gets ``U[-0.1, 0.1]`` noise and its ``qvel`` ``0.1 * N(0, 1)``
-(the standard reset); the tiles start at rest at the water line.
-
-Contacts: the narrow phase runs on the ``max_tile_pairs = 10`` closest of the 250 capsule-tile
-pairs a step (MJX's ``max_geom_pairs``), which include every touching pair (docs/DESIGN.md).
+The input is each of the 50 tiles' damping, drawn from ``U[0, 10]`` and set per rollout in the
+model's parameters, so rollouts of different inputs share one compiled program; nothing about
+the tiles is observed (a POMDP). The standard HalfCheetah reward, no early termination. The
+tiles, observation, reward and reset: docs/ENVS.md; the contact pruning: docs/DESIGN.md.
 """
 
 from __future__ import annotations
@@ -116,7 +79,7 @@ class HalfCheetahTilesState:
 
 
 def tiles_mjcf(params: HalfCheetahTilesParams) -> ET.Element:
-    """Brax's HalfCheetah with the floating tiles added (the module docstring)."""
+    """Brax's HalfCheetah with the floating tiles added (docs/ENVS.md, ``halfcheetah_tiles``)."""
     root = physics.brax_asset("half_cheetah.xml")
     # The file scales the cheetah to 14 kg with compiler/settotalmass, which would scale the
     # tiles too (and is deprecated): scale the cheetah's density instead, which gives the
@@ -164,7 +127,7 @@ def tiles_mjcf(params: HalfCheetahTilesParams) -> ET.Element:
 
 
 class HalfCheetahTiles(physics.MuJoCoEnv):
-    """``halfcheetah_tiles``; see the module docstring."""
+    """``halfcheetah_tiles``; docs/ENVS.md has its dynamics."""
 
     discrete = False
     name = "halfcheetah_tiles"

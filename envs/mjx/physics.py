@@ -1,22 +1,11 @@
 """The physics shared by the MuJoCo environments, on either backend.
 
-Models compile once, on the host, when an environment is built (``load_model``). An
-environment then steps its model through a ``Physics`` (``envs.mjx.backend``; ``make_physics``):
-
-- ``"mjx"`` (``MJXPhysics``): MuJoCo's JAX implementation, pure JAX, for accelerators; the
-  state is an ``mjx.Data`` and a control step runs its frame skip under ``lax.fori_loop``
-  (``simulate``).
-- ``"c"`` (``envs.mjx.c_physics.CPhysics``): MuJoCo's own C engine, called from inside the
-  compiled step through one batched host callback, for CPUs.
-- ``"auto"`` (``resolve_physics``): ``"c"`` when JAX's default backend is the CPU, else
-  ``"mjx"``.
-
-Both give the environment the same view of a state (``qpos``, ``qvel`` and the positions of
-the frames it asked for) and take the same inputs (controls, forces applied to bodies, mocap
-positions, per-rollout joint damping), so an environment's observations, rewards and
-termination are one piece of code for both. Also here, pure JAX: the bounded random walks that
-the input processes are made of (``clipped_random_walk``) and the rule that a step after
-``done`` changes nothing (``freeze_after_done``).
+``load_model`` compiles a model once, on the host; ``make_physics`` wraps it in a ``Physics``
+(``envs.mjx.backend``): ``"mjx"`` (``MJXPhysics``, pure JAX), ``"c"``
+(``envs.mjx.c_physics.CPhysics``, a host callback) or ``"auto"`` (``resolve_physics``: ``"c"``
+on a CPU). Both give an environment the same view of a state, so its observations, rewards and
+termination are one piece of code. Also the input processes' ``clipped_random_walk`` and
+``freeze_after_done``. The backends compared: docs/ENVS.md, "Physics backends".
 """
 
 from __future__ import annotations

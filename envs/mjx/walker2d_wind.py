@@ -1,44 +1,9 @@
 """Walker2d in random wind (paper section 6.1 and appendix K), simulated with MuJoCo.
 
-The model is Brax's bundled ``walker2d.xml`` (planar, 6 hinge motors with gear 100, timestep
-0.002 s), stepped ``frame_skip = 4`` physics steps per decision, so one decision lasts 0.008 s.
-
-Input process (appendix K). The wind is a bounded random walk: ``wind[0] ~ U[-1, 1]``, then
-``wind[t+1] = clip(wind[t] + N(0, 1), -10, 10)``. One input sequence is the whole path,
-``Inputs(wind: f32[episode_length])``; ``reset`` stores it in the state and decision ``t``
-replays ``wind[t]``, so the same sequence blows the same way in every rollout.
-
-How the wind acts. During decision ``t`` a horizontal force ``wind_force_scale * wind[t]``
-newtons (default scale 1, so the force in N equals the wind value) pushes the torso along +x
-at its centre of mass, through MuJoCo's ``xfrc_applied``, held for the whole control step.
-Positive wind pushes the walker forward, negative wind holds it back. (The walker weighs about
-24 kg, so the bounded wind accelerates it by at most about 0.4 m/s^2 horizontally.)
-
-Observation (17 or 18 floats): torso height, torso angle and the six joint angles
-(``qpos[1:]``, the height being the torso's world z), the nine joint velocities clipped to
-[-10, 10] (``qvel``), and, in the MDP version ``walker2d_wind``, the reading of an ideal force
-sensor on the torso: the wind force in N that acts during the coming decision, i.e. the agent
-observes ``z_t`` before acting on it (figure 3's MDP case). ``walker2d_wind_pomdp``
-(``observe_wind=False``, appendix H) drops that last entry.
-
-Action: six motor commands in [-1, 1] (MuJoCo clamps to the actuators' ``ctrlrange``).
-
-Reward (the standard Walker2d one, coefficients as in Gym and Brax):
-``forward_reward_weight * x_velocity + healthy_reward - ctrl_cost_weight * |action|^2`` with
-weights 1.0, 1.0 and 1e-3, ``x_velocity`` being the torso's x displacement over the decision
-divided by 0.008 s. The control cost is taken on the action as given, before clamping.
-
-Termination: the episode ends when the walker falls, i.e. when after a step the torso height
-leaves (0.8, 2.0) or the torso angle leaves (-1, 1) rad (the standard health criteria; the
-healthy bonus is paid on that last step too, as in Gym and Brax), or after ``episode_length =
-1000`` decisions. ``info["truncated"]`` tells the time limit apart from a fall. After ``done``
-``step`` keeps returning ``done=True``, reward 0 and the final observation.
-
-Reset: ``qpos`` and ``qvel`` get uniform noise in ``±reset_noise_scale`` (5e-3), drawn from the
-``reset`` key; the wind comes only from the input sequence.
-
-Physics: ``envs.make("walker2d_wind", physics="c" | "mjx" | "auto")``, MuJoCo's C engine or
-MJX (``envs.mjx.physics``); the state's ``data`` is that backend's state.
+The input is the wind's path, a clipped random walk; decision ``t`` pushes the torso along x
+with a force of ``wind[t]`` N. ``walker2d_wind`` observes the coming force (the MDP case),
+``walker2d_wind_pomdp`` does not. The reward is the standard Walker2d one, and a fall ends the
+episode. Model, input process, observation, reward, termination and reset: docs/ENVS.md.
 """
 
 from __future__ import annotations
@@ -103,7 +68,7 @@ class Walker2dWindState:
 
 
 class Walker2dWind(physics.MuJoCoEnv):
-    """``walker2d_wind`` (MDP) and ``walker2d_wind_pomdp``; see the module docstring."""
+    """``walker2d_wind`` (MDP) and ``walker2d_wind_pomdp``; docs/ENVS.md has their dynamics."""
 
     discrete = False
     name = "walker2d_wind"
