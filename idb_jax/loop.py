@@ -142,41 +142,32 @@ def train(
     allow_config_change: bool = False,
     checked: Preflight | None = None,
 ) -> TrainResult:
-    """Train ``cfg.num_seeds`` seeds in one program.
+    """Train ``cfg.num_seeds`` seeds in one program, every check first (``preflight``).
 
-    ``sweep={"entropy_start": [1.0, 0.1], ...}`` trains every combination of the values (of
-    fields in ``SWEEPABLE``) times ``num_seeds`` seeds, all in the same program; the results'
-    leading axis is then the members of ``result.sweep`` (see ``Sweep``).
+    - ``progress_fn(iteration, info)``: called after every chunk of ``eval_every`` iterations;
+      ``info`` holds the chunk's metrics (means over the chunk and the seeds), ``test_return``
+      (the latest test), ``env_steps`` (per seed, so far), ``seconds`` (since the start) and
+      ``steps_per_second`` (per seed, this chunk's own run, compiles and set-up left out); the
+      first call adds ``compile_seconds`` (the training chunk's) and ``setup_seconds``,
+      ``{what: seconds}`` of the work before it (the initial state, the heuristics' and the
+      untrained policy's tests). A ``starting(what)`` method, if any, is told of each of these
+      as it starts (``idb_jax.progress.Progress`` prints it).
+    - ``sweep={"entropy_start": [1.0, 0.1], ...}``: every combination of the values (fields in
+      ``SWEEPABLE``) times ``num_seeds`` seeds, in the same program; the results' leading axis
+      is then the members of ``result.sweep`` (``Sweep``).
+    - ``run_dir``: write a run folder there (``idb_jax.runs``), holding its lock, with a
+      checkpoint every ``checkpoint_every`` chunks; ``resume=True`` continues the run there to
+      where an uninterrupted run ends; a changed config or input data is refused unless
+      ``allow_config_change`` (recorded; ``idb_jax.resume.resume_changes``).
+    - ``devices``: spread the seeds (or the input sequences) over these (default: all;
+      ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say),
+      placed with ``trainer.with_placement`` (itself on one device). ``checked``: this
+      run's ``preflight``, made already, in place of trainer, run_dir, resume,
+      checkpoint_every, sweep and allow_config_change.
 
-    ``progress_fn(iteration, info)`` is called after every chunk of ``eval_every`` iterations
-    with that chunk's metrics (means over the chunk and the seeds), ``test_return`` (the
-    latest test), ``env_steps`` (per seed, so far), ``seconds`` (since the start) and
-    ``steps_per_second`` (env steps per seed over this chunk's own run: the compiles and the
-    set-up before the first chunk are left out); the first call also gets ``compile_seconds``,
-    the time spent compiling the training chunk, and ``setup_seconds``, ``{what: seconds}`` of
-    the work before it (the initial state, the heuristics' and the untrained policy's tests,
-    each compiled and run). A ``progress_fn`` with a ``starting(what)`` method is told of each
-    of these as it starts (``idb_jax.progress.Progress`` prints it), so that the wait before the
-    first chunk says what it waits for.
-    ``run_dir``: write a run folder there (``idb_jax.runs``), with a checkpoint every
-    ``checkpoint_every`` chunks; ``resume=True`` continues the run in ``run_dir`` from its last
-    checkpoint and ends where an uninterrupted run would (its logs rebuilt from the
-    checkpoint's history where they are damaged). A resume with a config (or input data) other
-    than the checkpoint's is refused unless ``allow_config_change`` (the changes are then
-    recorded in the run folder; ``idb_jax.resume.resume_changes``); without ``resume``,
-    ``run_dir`` must not hold a run. The run holds the folder's lock while it runs
-    (``idb_jax.runs.lock_run``): a second run of the same folder fails at once. ``devices``:
-    spread the seeds (or the input sequences) over these devices (default: all;
-    ``idb_jax.sharding``). ``trainer``: a ``Trainer`` of ``cfg`` to run (a subclass, say);
-    train runs ``trainer.with_placement(placement)`` for the devices' placement, which is the
-    trainer itself on one device. Every check comes first, before any work (``preflight``);
-    ``checked``: the ``preflight`` of this run, made already, whose arguments are then the
-    run's (give it instead of trainer, run_dir, resume, checkpoint_every, sweep and
-    allow_config_change). A NaN or inf in a metric or a parameter stops the run with
-    ``TrainingDiverged``, naming the iteration and the quantity; the run folder keeps the last
-    good checkpoint. A full disk stops it with ``idb_jax.runs.DiskFull``, which names the
-    intact checkpoint a resume continues from once space is free. No figures are drawn:
-    ``idb_jax.plot.plot_run(run_dir)`` draws the learning curve of the folder.
+    Raises ``TrainingDiverged`` at a NaN or inf (the last good checkpoint kept) and
+    ``idb_jax.runs.DiskFull`` on a full disk; docs/RELIABILITY.md has both, the resume and the
+    lock in full. Draws no figures (``idb_jax.plot.plot_run(run_dir)`` does).
     """
     with contextlib.ExitStack() as stack:
         if checked is None:

@@ -1,25 +1,10 @@
 """Plots from run folders: ``python -m idb_jax.plot RUN [RUN ...] [--out DIR]``.
 
-This module reads run folders and checkpoints; the drawing itself is ``idb_jax.figures``.
-
-- every run: its learning curve (test reward against environment steps, mean over seeds with
-  one standard deviation shaded, the heuristics as lines) in ``RUN/plots/``;
-- several runs: one figure comparing the runs of each environment (their test-reward curves
-  together, e.g. one run per baseline), in a folder of its own next to the first run,
-  ``compare_<run names>`` (``--out DIR`` to choose), never inside a run folder;
-- ``load_balance_2`` runs: the policy heatmap of figure 2c, from the last checkpoint;
-- ``abr`` runs: a timeline of bitrate, buffer and bandwidth on the first test input, titled
-  with the policy, its checkpoint's iteration and the trace;
-- every run whose baseline logs them: the explained variance of the return-to-go over the
-  iterations, as 50-iteration trailing means (``RUN/plots/explained_variance.png``; in
-  comparisons, one figure per env);
-- ``--pg-variance FILE``: ``benchmarks/pg_variance.py --json`` output, as bars of the last
-  checkpoint and as curves along the checkpoints.
-
-A run folder with no evaluation yet (a run that has not reached its first one) has nothing to
-plot: it is named on stderr, the others are plotted, and the exit status is 1. The figures of a
-policy (heatmap, timeline) need a checkpoint and are skipped, with a note, without one.
-Reward axes carry the env's unit (``envs.reward_description``, as train.py's table does).
+Each run's learning curve in RUN/plots/; with several runs, comparison figures in a folder of
+their own (never inside a run folder); a policy heatmap (load_balance_2) or a session timeline
+(abr) from the last checkpoint, and explained-variance curves where the baseline logs them.
+A run with no evaluation yet is named on stderr (exit status 1). This module reads the run
+folders; ``idb_jax.figures`` draws. Every figure: docs/TUTORIAL.md, section 4.
 """
 
 from __future__ import annotations

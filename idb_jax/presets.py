@@ -1,22 +1,10 @@
 """Per-environment hyperparameters: ``from_preset("abr")``, ``train.py --preset abr``.
 
-A preset is named after its environment and sets ``env`` and the fields that environment
-trains best with; every other field keeps ``TrainConfig``'s default, and fields given
-alongside override the preset's (``from_preset("abr", seed=3)``; on the command line, flags
-after or before ``--preset``). The config records the preset's name (``TrainConfig.preset``),
-so a run's ``config.json`` says where its values came from. The reproduction scripts build
-their configs from here, so each setting lives in one place.
-
-Where the values come from (docs/RESULTS.md has the measurements):
-
-- ``load_balance``, ``load_balance_2``, ``grid_world_1d``: ``TrainConfig``'s defaults, the
-  paper's appendix K for the discrete environments (A2C, Adam 1e-3, gamma 0.995, 64-32 ReLU),
-  with the entropy bonus starting at 0.01 (see ``TrainConfig.entropy_start``).
-- ``abr``: the recipe of issue 16's diagnosis in docs/RESULTS.md ("ABR").
-- the MuJoCo environments: appendix K for figure 4 (TRPO: gamma 0.99, GAE off, 128-64 ReLU
-  networks, value learning rate 1e-3, KL bound 0.01), and, for ``--algo ppo`` (figure 8), PPO as
-  in OpenAI baselines (clip 0.2, Adam 3e-4, 10 epochs of 32 minibatches); advantages
-  standardized per batch and no entropy bonus, as in both of those implementations.
+A preset sets ``env`` and the fields that environment trains best with; every other field
+keeps ``TrainConfig``'s default, fields given alongside override the preset's, and the config
+records the preset's name (``TrainConfig.preset``). The reproduction scripts build their
+configs from here, so each setting lives in one place. Where each preset's values come from:
+docs/CONFIG.md, "Presets".
 """
 
 from __future__ import annotations

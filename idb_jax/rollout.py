@@ -1,21 +1,10 @@
 """Rollouts of n input sequences x k rollouts each, all in one vmapped ``lax.scan``.
 
-Input repeatability (paper section 5): every one of the ``k`` rollouts of an input sequence
-replays the same ``z``; they differ only through the policy's and the environment's own
-randomness. The result is ``[n, k, T, ...]``, the shape the group and meta baselines need.
-The test rollouts (``rollout_test_inputs``) are one per test input, from the env, its
-parameters, a policy and one key alone.
-Episodes that end before ``T`` steps get ``mask = 0`` from then on. Without ``early_exit`` a
-``lax.scan`` runs all ``T`` steps and an ended episode keeps stepping (reward 0). With it, the
-whole batch steps in blocks of ``exit_check_every`` steps (a ``lax.scan`` each) inside one
-``lax.while_loop``, which stops after the first block at whose end every episode of the batch
-has ended; the masked steps hold zeros. Step ``t`` draws from the same key either way, so the
-valid steps are the same.
-
-The while loop runs over the batch, not per episode: a per-episode loop under ``vmap`` has a
-batched condition, and JAX then selects the whole carry, output buffers included, at every
-step (a copy of the batch's trajectories per step). Stepping in blocks also keeps that cost,
-which remains when the batch itself is vmapped (many seeds), to one select per block.
+Input repeatability (paper section 5): the ``k`` rollouts of an input sequence replay the same
+``z`` and differ only through the policy's and the environment's own randomness; the result is
+``[n, k, T, ...]``. ``rollout_test_inputs`` rolls out one episode per test input. Ended
+episodes get ``mask = 0``; ``early_exit`` stops the whole batch once all have ended, with the
+same valid steps (how, and why over the batch in blocks: docs/DESIGN.md, "``idb_jax/rollout.py``").
 """
 
 from __future__ import annotations
@@ -116,7 +105,7 @@ def rollout(
     """One episode driven by ``inputs``; ``num_steps`` defaults to the env's episode length.
 
     ``early_exit`` stops stepping once the episode has ended, checked every
-    ``exit_check_every`` steps (see the module's docstring). For many episodes, use
+    ``exit_check_every`` steps (docs/DESIGN.md, "``idb_jax/rollout.py``"). For many episodes, use
     ``rollout_batch`` or ``rollout_inputs``, whose loop stops when all of them have ended.
     """
     if early_exit:

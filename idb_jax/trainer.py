@@ -1,23 +1,10 @@
 """The compiled training step: ``Trainer`` and its ``TrainState``.
 
-``Trainer.iteration`` is one iteration of the paper's loop, on one screen: collect ``k``
-rollouts of each of ``n`` input sequences with the current policy, their returns-to-go, the
-baseline's values and fit, the advantages, the policy update, and the metrics. ``chunk`` runs
-``eval_every`` iterations in one ``lax.scan`` and then tests the policy on the test inputs; it
-is the jitted unit that ``idb_jax.loop.train`` calls (one compile per run; many seeds are one
-program, the chunk vmapped over a leading seed axis of the state).
-
-To follow one iteration, read, in order:
-
-1. ``idb_jax/trainer.py``, ``Trainer.iteration`` (here);
-2. ``idb_jax/rollout.py``, ``rollout_inputs``: the ``[n, k, T]`` trajectories;
-3. ``idb_jax/returns.py``: returns-to-go and advantages;
-4. ``idb_jax/baselines/state.py``, or the baseline of ``cfg.baseline``: ``fit`` (the interface
-   and its Theorem-1 contract are in ``idb_jax/baselines/base.py``);
-5. ``idb_jax/algos/a2c.py``, or the algorithm of ``cfg.algo``: ``update``.
-
-The small helpers they call (``ops.masked_mean``, ``normalization.RunningStats``, the networks
-of ``networks``) say what they do in their names and need not be read to follow it.
+``Trainer.iteration`` is one iteration of the paper's loop (collect, returns, baseline fit,
+advantages, policy update, metrics); ``Trainer.chunk`` runs ``eval_every`` of them in one
+``lax.scan`` and then tests the policy. The host loop that calls ``chunk`` is
+``idb_jax.loop``. Where to read next to follow one iteration: docs/DESIGN.md,
+"``idb_jax/trainer.py``".
 """
 
 from __future__ import annotations

@@ -1,25 +1,10 @@
 """``future``, ours: V(s_t, z_{t:}) from fixed and learned summaries of the future inputs.
 
-For input-driven environments where an input sequence cannot be replayed (k = 1 allowed):
-one network, trained across inputs like ``state``'s, reads the normalized observation, the
-step features of ``features.time_features``, and a summary of ``z_{t:}`` (the rows ``t``
-onwards of ``env.input_features``) computed once per input sequence, not per step or per
-rollout:
-
-* ``horizons``: the mean of every input feature over the next ``h`` steps
-  (``features.window_means``, one reverse cumulative sum); on load balancing, the work
-  arriving within the next 1, 4, 16 and 64 jobs and the time over which it arrives;
-* ``decays``: the discounted means of every input feature from ``t`` on
-  (``features.future_summaries``, a backward scan);
-* ``conv_channels > 0``: a learned 1-D convolution over ``z_{t:}`` that looks only forward
-  (kernel ``KERNEL_SIZE``, one ReLU layer per entry of ``conv_dilations``), so its output at
-  ``t`` reads rows ``t`` to ``t + (KERNEL_SIZE - 1) * sum(conv_dilations)``.
-
-The fixed summaries and the convolution's input pass through ``features.symlog``: Pareto job
-sizes hundreds of times the mean would otherwise dominate a network's input. Theorem 1 holds:
-the value at ``t`` reads the observation at ``t`` and the input rows from ``t`` on, nothing of
-any rollout's actions or rewards. It fits as ``lstm`` does (``state.fit_steps``: ``epochs``
-Adam steps per batch on the masked Huber or squared error).
+For inputs that cannot be replayed (k = 1 allowed): one network across inputs, like
+``state``'s, that also reads window means, discounted means and a forward-only convolution of
+the input rows from ``t`` on, computed once per input sequence; it reads no rollout's actions
+or rewards, so Theorem 1 holds. The defaults and why: docs/CONFIG.md, "The future baseline";
+which function computes what: docs/DESIGN.md, "``idb_jax/baselines/future.py``".
 """
 
 from __future__ import annotations
