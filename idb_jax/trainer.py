@@ -1,10 +1,11 @@
 """The compiled training step: ``Trainer`` and its ``TrainState``.
 
-``Trainer.iteration`` is one iteration of the paper's loop (collect, returns, baseline fit,
-advantages, policy update, metrics); ``Trainer.chunk`` runs ``eval_every`` of them in one
-``lax.scan`` and then tests the policy. The host loop that calls ``chunk`` is
-``idb_jax.loop``. Where to read next to follow one iteration: docs/DESIGN.md,
-"``idb_jax/trainer.py``".
+``Trainer.iteration`` is one iteration of the paper's loop; ``Trainer.chunk`` runs
+``eval_every`` of them in one ``lax.scan``, then tests the policy (``idb_jax.loop`` calls it).
+To follow one iteration, read in order: this file (``Trainer.iteration``); ``rollout.py``
+(``rollout_inputs``); ``returns.py``; the baseline's ``fit`` (``baselines/state.py``, the
+contract in ``baselines/base.py``); the algorithm's ``update`` (``algos/a2c.py``).
+docs/DESIGN.md, "``idb_jax/trainer.py``", says more.
 """
 
 from __future__ import annotations
