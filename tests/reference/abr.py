@@ -7,7 +7,7 @@ RTT, the wait when the buffer is full) moves the pointer on without taking bytes
 code and no trick with the JAX env (which searches prefix sums over a period and counts whole
 periods arithmetically), so agreement between the two is evidence that both are right.
 
-Conventions, the same as the JAX env's (the docstrings of ``envs.abr`` and ``envs.abr.dynamics``):
+Conventions, the same as the JAX env's (docs/ENVS.md, "`abr`"):
 
 - Sample ``i`` lasts ``time_s[i + 1] - time_s[i]`` seconds, the last one 1 s; after the last
   sample the trace starts again from the first. The episode starts ``start_s`` seconds into it.

@@ -2,8 +2,8 @@
 
 Written to be clear rather than fast: one rollout, float64 throughout, MuJoCo's C engine called
 the plainest way (``mj_step`` with the inputs written into ``MjData`` before each control step),
-and each environment's observation, reward and termination written out from its module
-docstring, sharing no code with ``envs.mjx``. The model is the environment's own compiled
+and each environment's observation, reward and termination written out from its section of
+docs/ENVS.md, sharing no code with ``envs.mjx``. The model is the environment's own compiled
 ``MjModel`` (what is being checked is everything around it).
 
 ``state()`` / ``frames()`` expose what the C backend keeps (``envs.mjx.c_physics``): MuJoCo's
