@@ -68,7 +68,7 @@ TRAINING_CASES = [
 def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
     """From each env's preset (idb_jax.presets), at small shapes."""
     k = {"rollouts_per_input": 1} if baseline == "future" else {}
-    if env == "abr":  # the oracle MPC is tested by test_abr.py; here it would cost ~15 s a case
+    if env == "abr":  # the oracle MPC: tested by test_abr_heuristics.py, ~15 s a case here
         k["heuristics"] = "deployable"
     result = train(tiny_config(preset=env, baseline=baseline, num_iterations=2, eval_every=2, **k))
     for name, values in result.metrics.items():

@@ -19,7 +19,7 @@ is left for the final sample is as precise as the download's own bytes wherever 
 it happens: each step rounds trace time by only ~1e-6 s in float32, however long the session
 (time is never one growing float). Over a 490-chunk episode a float64 simulation of the same
 trace and actions agrees to ~1e-4 s, ~1e-3 s where a jump in bandwidth amplifies the rounding
-(``tests/test_abr.py``).
+(``tests/test_abr_sim.py``).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ and switches, from the actions and rewards of any rollout (``idb_jax.rollout.Tra
 
 The rebuffering time is read back from the reward, which is linear in it (``dynamics.py``, step 4):
 ``rebuffer_s = (r_mbps - smoothness_penalty * |change| - reward) / rebuffer_penalty``, exact
-up to float32 rounding (``tests/test_abr.py`` checks it against the step's ``info``).
+up to float32 rounding (``tests/test_abr_trace_sets.py`` checks it against the step's ``info``).
 """
 
 from __future__ import annotations
