@@ -83,6 +83,40 @@ def trainer_batch(trainer, state, key):
     return traj, batch
 
 
+@pytest.fixture(scope="session")
+def steps():
+    """name -> (baseline of ``baselines_helpers.config(name)``, its compiled ``both_values``):
+    each baseline's step is compiled once for all the ``test_baselines*`` modules."""
+    from idb_jax.baselines import make_baseline
+    from tests.baselines_helpers import both_values, config
+
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            baseline = make_baseline(config(name))
+            cache[name] = baseline, both_values(baseline)
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def collected():
+    """env -> its ``baselines_helpers.Collected``, drawn on first use, once for all the
+    ``test_baselines*`` modules."""
+    from tests.baselines_helpers import collect
+
+    cache = {}
+
+    def get(env):
+        if env not in cache:
+            cache[env] = collect(env)
+        return cache[env]
+
+    return get
+
+
 _CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
 _OWN_CACHE = "IDB_JAX_TEST_CACHE_OWNER"
 

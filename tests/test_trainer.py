@@ -52,8 +52,8 @@ def test_many_seeds_in_one_program():
 
 # Every baseline trains on ABR (the richest inputs: a trace and the chunk sizes), and the LSTM
 # and future, the baselines that read the input features, on every discrete env, future with one
-# rollout per input (what it is for). The other pairs differ only in shapes; test_baselines.py
-# takes gradients of every baseline on every env.
+# rollout per input (what it is for). The other pairs differ only in shapes;
+# test_baselines_theorem.py takes gradients of every baseline on every env.
 # In the default run: meta_head on ABR (it runs Algorithm 1's inner loop too), the LSTM and
 # future on load_balance_2; the other pairs are `slow`.
 DEFAULT_CASES = {("abr", "meta_head"), ("load_balance_2", "lstm"), ("load_balance_2", "future")}
