@@ -3,6 +3,7 @@ persistent compilation cache for the whole session: many tests build the same ti
 separate Trainers, xdist workers and subprocesses), and each is compiled once per session."""
 
 import contextlib
+import importlib.util
 import os
 import shutil
 import tempfile
@@ -23,7 +24,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import envs.mjx.physics  # noqa: E402, F401
-from idb_jax import TrainConfig  # noqa: E402
+from idb_jax import TrainConfig, train  # noqa: E402
 
 COMPILES = []
 jax.monitoring.register_event_duration_secs_listener(
@@ -81,6 +82,16 @@ def trainer_batch(trainer, state, key):
     (``test_trainer`` checks that it is the trainer's)."""
     traj, _, batch = trainer.collect_batch(state, key)
     return traj, batch
+
+
+@pytest.fixture(scope="session")
+def finished_run(tmp_path_factory):
+    """One tiny run written to a folder (6 iterations, evaluations every 2), trained once for
+    all the ``test_runs*`` modules."""
+    path = tmp_path_factory.mktemp("run") / "r"
+    cfg = tiny_config(num_iterations=6, eval_every=2)
+    tensorboard = importlib.util.find_spec("tensorboardX") is not None
+    return path, cfg, train(cfg, run_dir=path, tensorboard=tensorboard)
 
 
 @pytest.fixture(scope="session")
