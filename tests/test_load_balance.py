@@ -7,6 +7,8 @@ inputs use small dyadic numbers and rates (0.5, 1, 2), on which float32 and floa
 exact: there everything, ties included, must agree exactly. Sampled inputs (float32 on the JAX
 side) agree to ~1e-5 relative, and a heuristic may then differ only where its two choices cost
 the same up to that precision (but not exactly the same: exact ties must be broken alike).
+Also vmap over inputs and params, and the validation of parameters and inputs; the bounded
+state (a calendar ring and far bookings) is ``test_load_balance_ring``'s.
 
 Compiles are few: one jitted (reset, step) pair per (num_servers, num_jobs) shape, built once
 per module, with ``params`` passed as an argument.
@@ -14,9 +16,7 @@ per module, with ``params`` passed as an argument.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -28,54 +28,19 @@ from hypothesis import strategies as st
 import envs
 from envs import heuristics
 from envs.load_balance import Inputs
+from tests.load_balance_helpers import (
+    EDGE_JOBS,
+    EDGE_RATES,
+    HEURISTIC_NAMES,
+    KEY,
+    NUM_JOBS,
+    by_heuristic,
+    fixed,
+    make_harness,
+    run_both,
+    sampled,
+)
 from tests.reference import load_balance as ref_lb
-
-HEURISTIC_NAMES = list(ref_lb.HEURISTICS)  # the deterministic ones, in a fixed order
-KEY = jax.random.key(0)
-NUM_JOBS = 200  # sampled episodes
-EDGE_RATES = (0.5, 1.0, 2.0)
-EDGE_JOBS = 8
-
-
-# --- harness ---------------------------------------------------------------------------------
-@dataclasses.dataclass
-class Harness:
-    """An env and params with jitted ``reset`` / ``step``, each also returning what the
-    heuristics would choose next."""
-
-    env: envs.InputDrivenEnv
-    params: object
-    reset: Callable
-    step: Callable
-
-
-def _heuristic_actions(obs, state, params):
-    policies = heuristics.for_env("load_balance")
-    return jnp.stack([policies[n](KEY, obs, state, params) for n in HEURISTIC_NAMES])
-
-
-def make_harness(name: str, **overrides) -> Harness:
-    env = envs.make(name, **overrides)
-
-    @jax.jit
-    def reset(inputs, params):
-        obs, state = env.reset(KEY, params, inputs)
-        return obs, state, state.queue_length, _heuristic_actions(obs, state, params)
-
-    @jax.jit
-    def step(state, action, params):
-        obs, state, reward, done, info = env.step(KEY, state, action, params)
-        return (
-            obs,
-            state,
-            reward,
-            done,
-            info,
-            state.queue_length,
-            _heuristic_actions(obs, state, params),
-        )
-
-    return Harness(env, env.default_params, reset, step)
 
 
 @pytest.fixture(scope="module")
@@ -101,108 +66,6 @@ def edge2():
 @pytest.fixture(scope="module")
 def edge1():
     return make_harness("load_balance", num_servers=1, service_rates=(0.5,), num_jobs=EDGE_JOBS)
-
-
-# --- one episode, both simulators in lockstep ------------------------------------------------
-def run_both(h: Harness, arrival, size, choose, *, exact: bool, params=None) -> dict:
-    """Drive the JAX env and the reference with the same inputs and actions; assert that they
-    agree at every step. ``choose(t, sim) -> action`` picks the action from the reference.
-
-    ``exact``: inputs on which float32 is exact; then heuristics must agree exactly and
-    numbers to 1e-9. Otherwise numbers agree to 1e-5 relative (of their own size plus a
-    typical scale) and a heuristic may differ only at a near-tie of its cost.
-    """
-    params = h.params if params is None else params
-    inputs = Inputs.create(arrival, size)
-    h.env.validate_inputs(inputs, params)
-    rates = np.asarray(params.service_rates, np.float64)
-    arrival64 = np.asarray(inputs.arrival_time, np.float64)  # the float32 values, exactly
-    size64 = np.asarray(inputs.job_size, np.float64)
-    num_jobs = len(arrival64)
-    sim = ref_lb.LoadBalanceReference(rates, arrival64, size64)
-
-    rtol = 1e-9 if exact else 1e-5
-    reward_scale = h.env.reward_scale(params)
-    size_scale = float(params.job_size_scale)
-    time_scale = float(params.mean_interarrival) * num_jobs
-
-    def close(x, y, scale, what):
-        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        np.testing.assert_allclose(x, y, rtol=rtol, atol=rtol * scale, err_msg=what)
-
-    out = jax.device_get(h.reset(inputs, params))
-    obs, state, queue, hacts = out
-    rewards, completions, near_ties = [], [], 0
-    for t in range(num_jobs):
-        where = f"job {t}"
-        close(obs, sim.observation(), size_scale, f"observation at {where}")
-        assert queue.tolist() == sim.queue_lengths(), f"queue lengths at {where}"
-        for i, name in enumerate(HEURISTIC_NAMES):
-            want, got = ref_lb.HEURISTICS[name](sim), int(hacts[i])
-            if got == want:
-                continue
-            cost_fn = ref_lb.HEURISTIC_COSTS[name]
-            assert not exact and cost_fn is not None, f"{name} at {where}: {got} != {want}"
-            cost = cost_fn(sim)
-            # A near-tie, not a tie: exact ties must be broken the same way.
-            gap = abs(cost[got] - cost[want])
-            assert 0 < gap <= 1e-5 * (abs(cost[want]) + 1.0), f"{name} at {where}: {got} != {want}"
-            near_ties += 1
-
-        action = int(choose(t, sim))
-        obs, state, reward, done, info, queue, hacts = jax.device_get(
-            h.step(state, jnp.int32(action), params)
-        )
-        r_ref, done_ref, info_ref = sim.step(action)
-        close(reward, r_ref, reward_scale, f"reward at {where}")
-        close(info["completion_time"], info_ref["completion_time"], time_scale, where)
-        assert bool(done) == done_ref == (t == num_jobs - 1), f"done at {where}"
-        assert int(info["job"]) == t and int(info["server"]) == action
-        rewards.append((float(reward), r_ref))
-        completions.append((float(info["completion_time"]), info_ref["completion_time"]))
-
-    # The drained system: no work, no jobs, the last job's size.
-    close(obs, sim.observation(), size_scale, "observation after the episode")
-    assert queue.tolist() == sim.queue_lengths() == [0] * len(rates)
-    assert np.all(obs[1:] == 0.0)
-
-    # The reference's completion events happened when its Lindley recursion said they would.
-    assert sim.completion_times() == [c for _, c in completions]
-
-    # Return == -sum(completion - arrival), for both.
-    r_jax, r_ref = (np.array(x, np.float64) for x in zip(*rewards, strict=True))
-    c_jax, c_ref = (np.array(x, np.float64) for x in zip(*completions, strict=True))
-    np.testing.assert_allclose(r_ref.sum(), -np.sum(c_ref - arrival64), rtol=1e-9, atol=1e-9)
-    total_scale = reward_scale * num_jobs
-    close(r_jax.sum(), -np.sum(c_jax - arrival64), total_scale, "JAX return")
-    close(r_jax.sum(), r_ref.sum(), total_scale, "return")
-
-    # step after done: done, reward 0, nothing changes.
-    obs_ref = sim.observation()
-    for action in (0, len(rates) - 1):
-        obs2, state2, reward2, done2, info2, queue2, _ = jax.device_get(
-            h.step(state, jnp.int32(action), params)
-        )
-        assert bool(done2) and float(reward2) == 0.0
-        np.testing.assert_array_equal(obs2, obs)
-        np.testing.assert_array_equal(queue2, queue)
-        assert float(info2["completion_time"]) == 0.0
-        assert sim.step(action)[:2] == (0.0, True)
-        assert sim.observation() == obs_ref and sim.queue_lengths() == [0] * len(rates)
-    return {"return": float(r_ref.sum()), "near_ties": near_ties}
-
-
-def fixed(actions) -> Callable:
-    return lambda t, sim: actions[t]
-
-
-def by_heuristic(name: str) -> Callable:
-    return lambda t, sim: ref_lb.HEURISTICS[name](sim)
-
-
-def sampled(h: Harness, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    z = h.env.sample_inputs(jax.random.key(seed), h.params)
-    return np.asarray(z.arrival_time), np.asarray(z.job_size)
 
 
 # --- the reference alone, against numbers worked out by hand ---------------------------------
@@ -329,6 +192,8 @@ def test_other_rates_same_compile(edge3):
 
 
 _gaps = st.sampled_from([0.0, 0.0, 0.5, 1.0, 2.0, 4.0, 16.0, 1000.0])
+
+
 _sizes = st.sampled_from([0.0, 0.5, 1.0, 2.0, 3.0, 8.0, 64.0])
 
 
@@ -391,165 +256,6 @@ def test_vmap_over_inputs_and_params():
         np.testing.assert_allclose(c_jax, sim.completion_times(), rtol=1e-5)
     # The two rate vectors really give different episodes.
     assert not np.allclose(rewards_p[0], rewards_p[1])
-
-
-# --- the bounded state: a calendar ring and far bookings -----------------------------------
-# A window far smaller than the episode sends many jobs to the far rings (a job finishing 8
-# or more arrivals ahead), so these cases go through every path of the ring: bookings that
-# wrap around the calendar, far jobs leaving their ring, several in one interval, the drain.
-RING_WINDOW = 8
-RING_RATES = {1: (0.75,), 3: (0.5, 1.0, 2.0), 10: tuple(np.linspace(0.15, 1.05, 10))}
-
-
-def _at_load(num_servers: int, load: float, **overrides) -> dict:
-    """Overrides of an env of ``num_servers`` servers at offered ``load``."""
-    rates = RING_RATES[num_servers]
-    mean_size = 100.0 * 1.5 / 0.5  # Pareto(scale 100, shape 1.5)
-    gap = mean_size / (load * float(np.sum(rates)))
-    return dict(num_servers=num_servers, service_rates=rates, mean_interarrival=gap, **overrides)
-
-
-@pytest.mark.parametrize("num_servers, load", [(1, 0.9), (3, 1.0), (10, 1.2)])
-def test_ring_against_reference(num_servers, load):
-    """Step by step against the reference (observations, queues, rewards, completion times,
-    the heuristics' choices, the frozen state after done) with bookings on the ring."""
-    overrides = _at_load(num_servers, load, num_jobs=300, window=RING_WINDOW, max_queue=300)
-    h = make_harness("load_balance", **overrides)
-    assert h.params.window == RING_WINDOW and h.params.max_queue == 300
-    arrival, size = sampled(h, seed=num_servers)
-    actions = np.random.default_rng(num_servers).integers(0, num_servers, 300)
-    run_both(h, arrival, size, fixed(actions), exact=False)
-    run_both(h, arrival, size, by_heuristic("earliest_finish"), exact=False)
-    # The far rings were used, jobs shared an entry, and more than one far job left the rings
-    # in some interval.
-    _, state = h.env.reset(KEY, h.params, Inputs.create(arrival, size))
-    most, shared, left_together = 0, 0, 0
-    for action in actions:
-        before = _far_jobs(state)
-        _, state, _, _, _ = h.step(state, jnp.int32(action), h.params)[:5]
-        most = max(most, _far_jobs(state))
-        shared = max(shared, int(np.asarray(state.far_last)[:, 1].max()))
-        left_together = max(left_together, before - _far_jobs(state))
-    assert most >= 3 and shared >= 2 and left_together >= 2, (most, shared, left_together)
-    assert _far_jobs(state) == 0  # the last step took every far job
-
-
-def _far_jobs(state) -> int:
-    """Jobs in the far rings of one env's state (an entry holds one or more)."""
-    far, head, count = (np.asarray(x) for x in (state.far, state.far_head, state.far_count))
-    capacity = far.shape[1]
-    return sum(
-        int(far[k, (head[k] + i) % capacity, 1]) for k in range(len(count)) for i in range(count[k])
-    )
-
-
-def _episodes(env, params, inputs, actions):
-    """Rewards, completion times, observations, queues and overflow flags of each episode."""
-
-    def episode(inputs, actions):
-        _, state = env.reset(KEY, params, inputs)
-
-        def body(state, action):
-            obs, state, reward, _, info = env.step(KEY, state, action, params)
-            out = (reward, info["completion_time"], obs, state.queue_length)
-            return state, (*out, info["queue_overflow"])
-
-        return jax.lax.scan(body, state, actions)[1]
-
-    return jax.device_get(jax.jit(jax.vmap(episode))(inputs, actions))
-
-
-@pytest.mark.parametrize("num_servers, load", [(3, 0.9), (10, 1.1)])
-def test_ring_long_episodes_match_reference_and_whole_calendar(num_servers, load):
-    """Long episodes near and above load 1: the ring's rewards and completion times equal the
-    reference's (to the tolerance of the sampled tests) and, observations and queues exactly,
-    the whole-episode calendar's."""
-    num_jobs, n = 3000, 3
-    default = envs.make("load_balance", num_jobs=num_jobs).default_params
-    assert (default.window, default.max_queue) == (num_jobs, 0)  # the whole episode: no rings
-    bounded = envs.make("load_balance", num_jobs=num_jobs, window=512).default_params
-    assert (bounded.window, bounded.max_queue) == (512, 256)
-    # room for every far job: the slow servers' queues grow without bound at these loads
-    ring = envs.make(
-        "load_balance",
-        **_at_load(num_servers, load, num_jobs=num_jobs, window=16, max_queue=num_jobs),
-    )
-    whole = envs.make(
-        "load_balance", **_at_load(num_servers, load, num_jobs=num_jobs, window=num_jobs)
-    )
-    assert whole.default_params.max_queue == 0  # no far bookings: no rings
-    keys = jax.random.split(jax.random.key(num_servers), n)
-    inputs = jax.vmap(ring.sample_inputs, in_axes=(0, None))(keys, ring.default_params)
-    actions = jnp.asarray(np.random.default_rng(1).integers(0, num_servers, (n, num_jobs)))
-    r_ring, c_ring, o_ring, q_ring, flag = _episodes(ring, ring.default_params, inputs, actions)
-    r_whole, c_whole, o_whole, q_whole, _ = _episodes(whole, whole.default_params, inputs, actions)
-    assert not flag.any()
-    np.testing.assert_array_equal(o_ring, o_whole)
-    np.testing.assert_array_equal(q_ring, q_whole)
-    np.testing.assert_array_equal(c_ring, c_whole)
-    scale = ring.reward_scale(ring.default_params)
-    np.testing.assert_allclose(r_ring, r_whole, rtol=1e-6, atol=1e-6 * scale)
-    rates = np.asarray(ring.default_params.service_rates, np.float64)
-    for b in range(n):
-        acts = np.asarray(actions[b])
-        r_ref, _, sim = ref_lb.rollout(
-            rates,
-            np.asarray(inputs.arrival_time[b], np.float64),
-            np.asarray(inputs.job_size[b], np.float64),
-            lambda sim, a=acts: a[sim.job_index],
-        )
-        np.testing.assert_allclose(r_ring[b], r_ref, rtol=1e-5, atol=1e-5 * scale)
-        np.testing.assert_allclose(c_ring[b], sim.completion_times(), rtol=1e-5)
-    # the queues at load >= 1 grew long: many jobs waited far ahead
-    assert q_ring.max() > 16
-
-
-def test_ring_overflow_gives_nan_never_a_wrong_reward():
-    """A server with more far bookings than max_queue: from that step on every reward is NaN
-    and info says so; before it the rewards are the reference's."""
-    num_jobs = 40
-    env = envs.make("load_balance", **_at_load(3, 1.0, num_jobs=num_jobs, window=4, max_queue=5))
-    params = env.default_params
-    inputs = env.sample_inputs(jax.random.key(3), params)
-    actions = jnp.zeros((1, num_jobs), jnp.int32)  # every job to the slowest server
-    rewards, _, _, _, flag = _episodes(
-        env, params, jax.tree.map(lambda x: x[None], inputs), actions
-    )
-    rewards, flag = rewards[0], flag[0]
-    first = int(np.argmax(flag))
-    assert flag[first] and np.all(flag[first:]) and not np.any(flag[:first])
-    assert np.all(np.isnan(rewards[first:])) and not np.any(np.isnan(rewards[:first]))
-    r_ref, _, _ = ref_lb.rollout(
-        np.asarray(params.service_rates, np.float64),
-        np.asarray(inputs.arrival_time, np.float64),
-        np.asarray(inputs.job_size, np.float64),
-        lambda sim: 0,
-    )
-    scale = env.reward_scale(params)
-    np.testing.assert_allclose(rewards[:first], r_ref[:first], rtol=1e-5, atol=1e-5 * scale)
-    # With room for them, the same episode is exact to the end.
-    roomy = envs.make("load_balance", **_at_load(3, 1.0, num_jobs=num_jobs, window=4))
-    rewards, _, _, _, flag = _episodes(
-        roomy, roomy.default_params, jax.tree.map(lambda x: x[None], inputs), actions
-    )
-    assert not flag.any()
-    np.testing.assert_allclose(rewards[0], r_ref, rtol=1e-5, atol=1e-5 * scale)
-
-
-def test_state_size_does_not_grow_with_the_episode():
-    """With a window (bounded state, opt-in); the default whole-episode calendar grows."""
-
-    def state_bytes(num_jobs, **window):
-        env = envs.make("load_balance", num_jobs=num_jobs, **window)
-        z = jax.eval_shape(env.sample_inputs, KEY, env.default_params)
-        _, state = jax.eval_shape(env.reset, KEY, env.default_params, z)
-        return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(state.replace(inputs=())))
-
-    bounded = {"window": 512}
-    assert state_bytes(1_000, **bounded) == state_bytes(10_000, **bounded) < 50_000
-    assert state_bytes(100_000, **bounded) == state_bytes(1_000_000, **bounded) < 70_000
-    assert state_bytes(500, **bounded) < state_bytes(1_000, **bounded)  # 500 rows: no rings
-    assert state_bytes(10_000) > 5 * state_bytes(10_000, **bounded)  # the default: the episode
 
 
 # --- validation ------------------------------------------------------------------------------
