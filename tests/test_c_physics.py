@@ -6,7 +6,7 @@ backend gives the reference's next state bit for bit and its observation, reward
 to float32 rounding, over episodes with random actions and inputs (falls, landings on the
 tiles, joint limits and time limits among them). Run on their own, the backend's trajectories
 follow the reference's (the warm start it carries is the only difference). These tests compile
-no MJX program, so they are cheap; ``tests/test_mjx_envs.py`` compares the two backends.
+no MJX program, so they are cheap; ``tests/test_mjx_physics.py`` compares the two backends.
 """
 
 from __future__ import annotations

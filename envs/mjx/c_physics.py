@@ -26,7 +26,7 @@ warm start but returns none, so the warm start of the next control step is MuJoC
 of the last physics step recovered from the velocities, ``(qvel_after - qvel_before) /
 timestep``: exact for undamped dofs, and off by the Euler integrator's implicit damping term for
 damped ones (measured on the walker: at most 2e-4 rad/s per control step against the loop's
-carried warm start, median 1e-15; ``tests/test_mjx_envs.py`` holds the comparison).
+carried warm start, median 1e-15; ``tests/test_mjx_physics.py`` holds the comparison).
 
 What the callback costs: no ``jax.grad`` through the physics (the policy-gradient methods here
 never need it); ``"c"`` only where JAX computes on the CPU (``physics.resolve_physics``); the
