@@ -52,8 +52,8 @@ def test_many_seeds_in_one_program():
 
 # Every baseline trains on ABR (the richest inputs: a trace and the chunk sizes), and the LSTM
 # and future, the baselines that read the input features, on every discrete env, future with one
-# rollout per input (what it is for). The other pairs differ only in shapes; test_baselines.py
-# takes gradients of every baseline on every env.
+# rollout per input (what it is for). The other pairs differ only in shapes;
+# test_baselines_theorem.py takes gradients of every baseline on every env.
 # In the default run: meta_head on ABR (it runs Algorithm 1's inner loop too), the LSTM and
 # future on load_balance_2; the other pairs are `slow`.
 DEFAULT_CASES = {("abr", "meta_head"), ("load_balance_2", "lstm"), ("load_balance_2", "future")}
@@ -68,7 +68,7 @@ TRAINING_CASES = [
 def test_baselines_train_on_the_discrete_envs_without_nan(env, baseline):
     """From each env's preset (idb_jax.presets), at small shapes."""
     k = {"rollouts_per_input": 1} if baseline == "future" else {}
-    if env == "abr":  # the oracle MPC is tested by test_abr.py; here it would cost ~15 s a case
+    if env == "abr":  # the oracle MPC: tested by test_abr_heuristics.py, ~15 s a case here
         k["heuristics"] = "deployable"
     result = train(tiny_config(preset=env, baseline=baseline, num_iterations=2, eval_every=2, **k))
     for name, values in result.metrics.items():
