@@ -132,7 +132,7 @@ def test_plot_before_first_evaluation(finished_run, tmp_path, capsys):
     (empty / "metrics.jsonl").touch()
     (empty / "checkpoints").mkdir()
     no_checkpoint = copy_run(path, tmp_path / "no-checkpoint", drop_checkpoints=(4, 6))
-    shutil.rmtree(no_checkpoint / "plots")
+    shutil.rmtree(no_checkpoint / "plots", ignore_errors=True)  # there once another test plotted
     with no_compilation(), pytest.raises(SystemExit) as exit:
         plot.main([str(config_only), str(empty), str(no_checkpoint)])
     assert exit.value.code == 1
