@@ -548,13 +548,14 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         save_config,
         sweep_from_settings,
     )
-    from idb_jax.sharding import maybe_initialize_distributed, placement
+    from idb_jax.sharding import is_primary, maybe_initialize_distributed, placement
 
     try:
         cfg, run = parse(argv)
         if run.save_config is not None:
             print(f"config written to {save_config(cfg, run.save_config)}")
             return 0
+        maybe_initialize_distributed()  # before any JAX work: it fixes the devices
         if run.resume is not None:
             sweep = sweep_from_settings(read_sweep(run.resume))  # --resume takes the run's sweep
         else:
@@ -591,7 +592,6 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
             f"; recorded in {run.resume / CONFIG_CHANGES}",
             flush=True,
         )
-    maybe_initialize_distributed()
     if len(jax.devices()) > 1:  # say how the run is spread (train() warns if it cannot be)
         members = cfg.num_seeds * math.prod(len(v) for v in sweep.values())
         with warnings.catch_warnings():
@@ -600,8 +600,10 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
     results = {}
     for baseline, c in configs.items():
         run_dir = checked[baseline].run_dir
-        verb = "resuming" if run.resume else "run folder"
-        print(f"{verb}: {run_dir}" + (f" ({baseline})" if run.compare else ""), flush=True)
+        verb, shown = "resuming" if run.resume else "run folder", run_dir
+        if not is_primary():  # process 0 of a multi-process run writes the run folder
+            verb, shown = f"process {jax.process_index()}", "its run folder is process 0's"
+        print(f"{verb}: {shown}" + (f" ({baseline})" if run.compare else ""), flush=True)
         progress = Progress(c.num_iterations, run.progress)
         try:
             results[baseline] = train(
@@ -626,7 +628,8 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
             print(f"\ninterrupted; continue with: {hint}", file=sys.stderr)
             return 130
         progress.close()
-        plot_run(run_dir)
+        if is_primary():
+            plot_run(run_dir)
     if sweep:
         print(sweep_report(cfg, results[cfg.baseline]))
     else:
@@ -634,6 +637,8 @@ def _main(argv: list[str], locks: contextlib.ExitStack) -> int:
         env = checked[cfg.baseline].trainer.env
         test_set = env.describe_test_set(env.default_params, num)
         print(report(cfg, results, env.reward_description, test_set))
+    if not is_primary():
+        return 0
     run_dirs = [c.run_dir for c in checked.values()]
     for run_dir in run_dirs:
         plots = shlex.join(["python", "-m", "idb_jax.plot", str(run_dir)])

@@ -77,8 +77,16 @@ class Checkpointer:
 
     def __init__(self, folder: str | Path, keep: int = 2):
         self.folder = Path(folder).absolute()
+        # Of a multi-process run, process 0 alone writes (the state gathered whole) and the
+        # others only read: each process's manager is its own, with no barrier between them.
+        alone = {}
+        if jax.process_count() > 1:
+            me = jax.process_index()
+            alone["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
+                primary_host=me, active_processes={me}
+            )
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False
+            max_to_keep=keep, create=True, enable_async_checkpointing=False, **alone
         )
         # The handler named up front: reading a step's metadata then needs no restore first.
         self.manager = ocp.CheckpointManager(

@@ -104,6 +104,21 @@ def preflight(
     from idb_jax.resume import check_resume, resume_changes
     from idb_jax.runs import check_new_run_dir, check_writable, default_run_dir, lock_run
 
+    if not sharding.is_primary():
+        # Process 0 of a multi-process run alone makes, locks and writes the run folder; the
+        # others write nothing, and read a resumed run's checkpoint (the folder must be on a
+        # filesystem they see too).
+        changes = {}
+        if resume:
+            run_dir = Path(run_dir)
+            check_resume(run_dir, cfg.num_iterations)
+            input_data = trainer.env.input_data(trainer.env_params)
+            changes = resume_changes(run_dir, recorded, input_data, allow_config_change)
+        yield Preflight(
+            cfg, trainer, run_dir if resume else None, resume, checkpoint_every, sweep,
+            allow_config_change, recorded, changes,
+        )  # fmt: skip
+        return
     if resume:
         run_dir = Path(run_dir)
         with lock_run(run_dir):  # first: a second run of the folder stops here
@@ -239,26 +254,41 @@ def _run(
         setting = members.settings[index // cfg.num_seeds]
         return f"seed {cfg.seed + index % cfg.num_seeds}" + (f", {setting}" if setting else "")
 
-    # On several hosts the seed axis spans processes: gather it everywhere to log it.
-    fetch = jax.device_get if jax.process_count() == 1 else _process_allgather
-
+    # With several processes the seed axis spans them: every array the host reads is gathered
+    # whole on every process (a collective), so each checks, logs and reports the same
+    # metrics; process 0 alone writes the run folder, checkpoints of the gathered state.
+    fetch = sharding.to_host
+    primary = sharding.is_primary()
+    saving = bool(sharding.broadcast(np.int32(run_dir is not None and primary)))
     writer = checkpoints = record = None
     if run_dir is not None:
         from idb_jax.checkpoint import Checkpointer  # orbax loads only for runs that save
         from idb_jax.resume import run_record
         from idb_jax.run_logs import RunWriter
 
-        record = run_record(checked.recorded, trainer.env.input_data(trainer.env_params))
-        writer = RunWriter(run_dir, checked.recorded, tensorboard, members.settings)
-        checkpoints = Checkpointer(run_dir / "checkpoints")
+        if primary:
+            record = run_record(checked.recorded, trainer.env.input_data(trainer.env_params))
+            writer = RunWriter(run_dir, checked.recorded, tensorboard, members.settings)
+        checkpoints = Checkpointer(run_dir / "checkpoints")  # the others: to read a resume's
+    saved = [None]  # the iteration of the latest checkpoint, the same on every process
+
+    def save(iteration: int, state: TrainState) -> None:
+        """Checkpoint ``state``: gathered by every process, written by process 0."""
+        host = fetch(state) if jax.process_count() > 1 else state
+        if writer is not None:
+            checkpoints.save(iteration, host, history.arrays(), record)
+        saved[0] = iteration
 
     test_inputs = placement.replicate(trainer.test_inputs())
     values = {k: jnp.asarray(v) for k, v in members.values.items()}
     init = jax.vmap(lambda v, key: member(v).init(key))
     if resume:
         template = jax.eval_shape(init, values, members.keys)
-        state, arrays = checkpoints.restore(template)
+        latest = checkpoints.latest()
+        step = int(sharding.broadcast(np.int64(-1 if latest is None else latest)))  # process 0's
+        state, arrays = checkpoints.restore(template, None if step < 0 else step)
         state, history = placement.place_state(state), History(arrays)
+        saved[0] = history.iterations
     else:
         what = "the initial state"
         if cfg.normalize_observations:
@@ -306,15 +336,17 @@ def _run(
             )
         history.add_evaluation(0, first_test)
     env_steps = 0.0
+    if resume:
+        rows, evaluations = history_logs(history, len(members.settings))
+        env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
     if writer is not None:
         if resume:
-            rows, evaluations = history_logs(history, len(members.settings))
             writer.start(heuristics, (history.iterations, rows, evaluations), checked.changes)
-            env_steps = rows[-1]["env_steps"] if rows else 0.0  # as the logs go on from it
         else:
             writer.start(heuristics)
             writer.log([], evaluation_row(0, 0.0, history.test_return[-1], len(members.settings)))
-            checkpoints.save(0, state, history.arrays(), record)
+    if saving and not resume:
+        save(0, state)
     total = cfg.num_iterations
     stalls = StallTracker(members.size, trainer.env.discrete, which)
     stalls.add(history.metric_arrays(history.iterations) if history.iterations else {})
@@ -345,10 +377,11 @@ def _run(
             if bad is not None:
                 offset, index, quantity = bad
                 where = ""
-                if checkpoints is not None:
-                    if checkpoints.latest() != first:
-                        checkpoints.save(first, state, history.arrays(), record)
-                    where = f"; the last good checkpoint (iteration {first}) is in {run_dir}"
+                if saving:
+                    if saved[0] != first:
+                        save(first, state)
+                    folder = run_dir if run_dir is not None else "process 0's run folder"
+                    where = f"; the last good checkpoint (iteration {first}) is in {folder}"
                 advice = "Lower the learning rates, set max_grad_norm, or check the inputs for NaN"
                 cause = trainer.env.nan_reward_cause(trainer.env_params)
                 if cause is not None and quantity in ("train_return", "test_return"):
@@ -369,8 +402,8 @@ def _run(
                 writer.log(
                     rows, evaluation_row(done, env_steps, test_returns, len(members.settings))
                 )
-                if -(-done // cfg.eval_every) % checkpoint_every == 0 or done == total:
-                    checkpoints.save(done, new_state, history.arrays(), record)
+            if saving and (-(-done // cfg.eval_every) % checkpoint_every == 0 or done == total):
+                save(done, new_state)
             state = new_state
             if progress_fn is not None:
                 summary = {k: float(np.mean(v[:, : done - first])) for k, v in metrics.items()}
@@ -391,6 +424,7 @@ def _run(
     finally:
         if writer is not None:
             writer.close()
+        if checkpoints is not None:
             checkpoints.close()
 
     metrics = history.metric_arrays(cfg.num_iterations)
@@ -398,6 +432,8 @@ def _run(
         "iteration": np.asarray(history.eval_iteration),
         "test_return": np.stack(history.test_return, axis=1),
     }
+    if jax.process_count() > 1:  # the result whole on every process, as with one
+        state = fetch(state)
     params = (state.policy_params, state.obs_stats)
     if members.size == 1:
         metrics = {k: v[0] for k, v in metrics.items()}
@@ -406,9 +442,3 @@ def _run(
     return TrainResult(
         params, metrics, evaluations, heuristics, state, run_dir, members if swept else None
     )
-
-
-def _process_allgather(tree: Any) -> Any:
-    from jax.experimental import multihost_utils
-
-    return multihost_utils.process_allgather(tree, tiled=True)
