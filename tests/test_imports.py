@@ -67,7 +67,15 @@ LAYERS = [
     ("the host loop of a run", ["idb_jax.loop"]),
     (
         "the public package, the commands and the scripts",
-        ["idb_jax", "idb_jax.plot", "idb_jax.figures", "train", "benchmarks.*"],
+        [
+            "idb_jax",
+            "idb_jax.plot",
+            "idb_jax.figures",
+            "idb_jax.cli",
+            "idb_jax.command",
+            "train",
+            "benchmarks.*",
+        ],
     ),
 ]
 
