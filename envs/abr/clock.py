@@ -1,9 +1,11 @@
 """The trace clock: where in the trace a download ends, exactly and cheaply.
 
-A ``TracePosition`` (sample, seconds into it, whole periods) moves by two O(log trace length)
-searches a step over per-period running totals of the bytes, kept as two-float sums so that
-float32 stays precise however long the session. The derivation: docs/DESIGN.md,
-"``envs/abr/clock.py``".
+A ``TracePosition`` (sample, seconds into it, whole periods) moves by two searches a step over
+per-period sample starts and running totals of the bytes, kept as two-float sums so that
+float32 stays precise however long the session. Each search first reads the ``WINDOW`` samples
+from the position's own sample, a cursor that only moves forward within a period, and only when
+the answer is not there falls back to O(log trace length) binary searches. The derivation:
+docs/DESIGN.md, "``envs/abr/clock.py``".
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from flax import struct
 from envs.abr.traces import BYTES_PER_MBIT, Inputs
 
 _BLOCK = 32  # entries per block of the two-stage search over a trace's samples (``_search``)
+# entries from the cursor that ``_search_from`` reads before it searches (0: search only)
+WINDOW = 16
 
 
 @struct.dataclass
@@ -106,6 +110,42 @@ def _search(table: jax.Array, coarse: jax.Array, size: int, accept) -> jax.Array
     return block + _last_index(inside, _BLOCK)
 
 
+def _search_from(
+    table: jax.Array, coarse: jax.Array, size: int, accept_of, args, cursor: jax.Array
+) -> jax.Array:
+    """``_search(table, coarse, size, accept_of(*args))``, looked for first after ``cursor``.
+
+    The trace clock's cursor, the sample it is in, only moves forward within a period, and a
+    step moves it by a few samples, so the answer is usually among the ``WINDOW`` entries from
+    the cursor (or, past the period's end, from the table's start): they are read at once, and
+    when ``accept`` holds at the first and fails at one of them, the answer is the last
+    accepted one, with no dependent lookups. Otherwise ``_search`` finds it, inside a
+    ``while_loop`` that runs its body at most once: under ``vmap`` the loop runs only in the
+    steps where some env of the batch needs it (a ``cond`` would become a ``select``, and
+    search in every step). The search builds its ``accept`` from ``args`` again, so that only
+    the window's answer is carried into the loop, and is tied to the loop's carry, so that XLA
+    does not hoist it out. For an ``accept`` that is true up to an index and false after it,
+    both answers are the same index.
+    """
+    n = table.shape[0]
+    width = min(WINDOW, n)
+    if width == 0:
+        return _search(table, coarse, size, accept_of(*args))
+    first = jnp.clip(cursor, 0, n - width)
+    j = first + jnp.arange(width)
+    accepted = accept_of(*args)(jax.lax.dynamic_slice(table, (first,), (width,))) & (j < size)
+    count = jnp.sum(accepted.astype(jnp.int32))
+    found = (accepted[0] | (first == 0)) & ((count < width) | (first + width >= size))
+
+    def search(carry):
+        _, table_, coarse_, args_ = jax.lax.optimization_barrier((carry, table, coarse, args))
+        answer = _search(table_, coarse_, size, accept_of(*args_))
+        return answer.astype(carry[0].dtype), jnp.bool_(True)
+
+    start = (first + jnp.maximum(count - 1, 0), found)
+    return jax.lax.while_loop(lambda carry: ~carry[1], search, start)[0]
+
+
 def make_link(inputs: Inputs, payload_portion: jax.Array) -> Link:
     """The ``Link`` of a trace whose payload is ``payload_portion`` of its bandwidth."""
     n = inputs.time_s.shape[-1]
@@ -125,13 +165,9 @@ def _unpack(packed: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.real(packed), jnp.imag(packed)
 
 
-def _place(link: Link, segment: jax.Array, seconds: jax.Array) -> TracePosition:
-    """The position ``seconds`` (>= 0) after the start of ``segment``, in periods from there.
-
-    Within the period the sample is found by a search over the sample starts taken relative to
-    ``segment``'s (so that the offset found is a difference of nearby times); past the period's
-    end, whole periods are counted off and the rest is found from the period's start.
-    """
+def _query(link: Link, segment: jax.Array, seconds: jax.Array):
+    """``_place``'s query: whether it wraps, the whole periods past the first, and the time
+    ``query`` from ``base`` that the sample start must not pass."""
     to_end = link.period_s - link.seg_start[segment]
     wraps = seconds >= to_end
     beyond = jnp.maximum(seconds - to_end, 0.0)
@@ -141,8 +177,30 @@ def _place(link: Link, segment: jax.Array, seconds: jax.Array) -> TracePosition:
     beyond = jnp.maximum(jnp.where(over, beyond - link.period_s, beyond), 0.0)
     base = jnp.where(wraps, 0.0, link.seg_start[segment])
     query = jnp.where(wraps, beyond, seconds)
-    i = _search(
-        link.seg_start, link.seg_start_coarse, link.rate.shape[0], lambda t: t - base <= query
+    return wraps, whole, over, base, query
+
+
+def _place(link: Link, segment: jax.Array, seconds: jax.Array) -> TracePosition:
+    """The position ``seconds`` (>= 0) after the start of ``segment``, in periods from there.
+
+    Within the period the sample is found by a search over the sample starts taken relative to
+    ``segment``'s (so that the offset found is a difference of nearby times); past the period's
+    end, whole periods are counted off and the rest is found from the period's start.
+    """
+    wraps, whole, over, base, query = _query(link, segment, seconds)
+
+    def accept_of(link, segment, seconds):
+        _, _, _, base, query = _query(link, segment, seconds)
+        return lambda t: t - base <= query
+
+    cursor = jnp.where(wraps, 0, segment)
+    i = _search_from(
+        link.seg_start,
+        link.seg_start_coarse,
+        link.rate.shape[0],
+        accept_of,
+        (link, segment, seconds),
+        cursor,
     )
     periods = jnp.where(wraps, 1 + whole.astype(jnp.int32) + over.astype(jnp.int32), 0)
     offset = jnp.maximum(query - (link.seg_start[i] - base), 0.0)
@@ -163,16 +221,8 @@ def elapsed(link: Link, start: TracePosition, end: TracePosition) -> jax.Array:
     )
 
 
-def download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePosition, jax.Array]:
-    """Download ``nbytes`` from ``at``; returns where it ends and the seconds it took.
-
-    The download ends when the link has delivered ``target = (bytes from the start of at's
-    period to at) + nbytes``: after the whole periods below ``target``, in the first sample
-    whose end has delivered the rest, i.e. the last sample whose start has delivered less,
-    which therefore has a positive rate. A search over the running total ``cum`` finds it.
-    ``target`` and ``cum`` are two-float sums, so the remainder left for that sample is as
-    precise as the bytes of this download, wherever in the period it happens.
-    """
+def _target(link: Link, at: TracePosition, nbytes: jax.Array):
+    """``download``'s target, the bytes from the start of its period, and the whole periods."""
     size = link.rate.shape[0]
     cum = lambda i: _unpack(link.cum_bytes[i])
     per_period = cum(size)
@@ -187,9 +237,32 @@ def download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePos
     shift = over.astype(whole.dtype) - under.astype(whole.dtype)
     whole = whole + shift
     target = _add2(target, (-shift * per_period[0], -shift * per_period[1]))
+    return target, whole
 
-    below = lambda packed: _less2(_unpack(packed), target)
-    segment = _search(link.cum_bytes, link.cum_bytes_coarse, size, below)
+
+def download(link: Link, at: TracePosition, nbytes: jax.Array) -> tuple[TracePosition, jax.Array]:
+    """Download ``nbytes`` from ``at``; returns where it ends and the seconds it took.
+
+    The download ends when the link has delivered ``target = (bytes from the start of at's
+    period to at) + nbytes``: after the whole periods below ``target``, in the first sample
+    whose end has delivered the rest, i.e. the last sample whose start has delivered less,
+    which therefore has a positive rate. A search over the running total ``cum`` finds it, from
+    ``at``'s sample (or the period's start, after whole periods).
+    ``target`` and ``cum`` are two-float sums, so the remainder left for that sample is as
+    precise as the bytes of this download, wherever in the period it happens.
+    """
+    size = link.rate.shape[0]
+    cum = lambda i: _unpack(link.cum_bytes[i])
+    target, whole = _target(link, at, nbytes)
+
+    def accept_of(link, at, nbytes):
+        target, _ = _target(link, at, nbytes)
+        return lambda packed: _less2(_unpack(packed), target)
+
+    cursor = jnp.where(whole > 0, 0, at.segment)
+    segment = _search_from(
+        link.cum_bytes, link.cum_bytes_coarse, size, accept_of, (link, at, nbytes), cursor
+    )
     start_hi, start_lo = cum(segment)
     rest = (target[0] - start_hi) + (target[1] - start_lo)
     rate = link.rate[segment]
