@@ -135,7 +135,9 @@ def _search_from(
     j = first + jnp.arange(width)
     accepted = accept_of(*args)(jax.lax.dynamic_slice(table, (first,), (width,))) & (j < size)
     count = jnp.sum(accepted.astype(jnp.int32))
-    found = (accepted[0] | (first == 0)) & ((count < width) | (first + width >= size))
+    # ``accept`` holds at the window's first entry if anywhere in it (count > 0): the count is
+    # the window's one use, so that XLA fuses the window's read into it
+    found = ((count > 0) | (first == 0)) & ((count < width) | (first + width >= size))
 
     def search(carry):
         _, table_, coarse_, args_ = jax.lax.optimization_barrier((carry, table, coarse, args))
