@@ -26,7 +26,7 @@ import pytest
 import envs
 from envs.abr import Inputs, clock
 from envs.abr.heuristics import oracle_plan_values
-from tests.reference import abr as ref
+from tests.abr_helpers import reference_for
 
 ENV = envs.make("abr")
 PARAMS = ENV.default_params
@@ -84,21 +84,7 @@ def batch(traces: list[Inputs]) -> Inputs:
 
 
 def reference_steps(inputs: Inputs, actions: np.ndarray) -> list[dict]:
-    n = int(inputs.length)
-    sim = ref.ReferenceABR(
-        np.asarray(inputs.time_s, np.float64)[:n],
-        np.asarray(inputs.bandwidth_mbps, np.float64)[:n],
-        float(inputs.start_s),
-        np.asarray(PARAMS.chunk_bytes, np.float64),
-        np.asarray(PARAMS.bitrates_kbps, np.float64),
-        chunk_duration_s=float(PARAMS.chunk_duration_s),
-        buffer_cap_s=float(PARAMS.buffer_cap_s),
-        drain_quantum_s=float(PARAMS.drain_quantum_s),
-        link_rtt_s=float(PARAMS.link_rtt_s),
-        packet_payload_portion=float(PARAMS.packet_payload_portion),
-        rebuffer_penalty=float(PARAMS.rebuffer_penalty),
-        smoothness_penalty=float(PARAMS.smoothness_penalty),
-    )
+    sim = reference_for(inputs, PARAMS)
     return [sim.step(int(a)) for a in actions]
 
 
