@@ -3,13 +3,13 @@
 One iteration is everything ``idb_jax.Trainer.iteration`` does: draw n input sequences, roll
 each out k times with the policy, compute returns, the baseline (MAML inner loops included)
 and advantages, and update the policy and the baseline. The benchmark compiles
-``lax.scan`` over ``--iterations`` iterations (vmapped over ``--num-seeds`` seeds), runs it once
-to warm up, then times ``--repeats`` runs; env steps counted are the valid steps of all
-rollouts. All baselines run in the same process. Every baseline is compiled first; then each
-of ``--repeats`` rounds times one run of every baseline (the order rotating from round to
-round), and a baseline's cost against ``state`` is the median over rounds of its time over
-``state``'s in the same round: a paired ratio that a machine's load, shifting over minutes,
-moves far less than it moves the absolute rates. Every config starts from the env's preset
+``lax.scan`` over ``--iterations`` iterations (vmapped over ``--num-seeds`` seeds); env steps
+counted are the valid steps of all rollouts. All baselines run in the same process. Every
+baseline is compiled (and run once) first; then each of ``--repeats`` rounds times one run
+of every baseline (the order rotating from round to round), and a baseline's cost against
+``state`` is the median over rounds of its time over ``state``'s in the same round: a paired
+ratio that a machine's load, shifting over minutes, moves far less than it moves the absolute
+rates. Every config starts from the env's preset
 (``idb_jax.presets``: for the MuJoCo envs the paper's TRPO and PPO settings).
 
     python benchmarks/train_throughput.py                       # load_balance, all baselines
@@ -36,6 +36,7 @@ if not __package__:  # run by path: the repository root on sys.path
     import _bootstrap  # noqa: F401
 
 from benchmarks.options import parse_assignments
+from benchmarks.timing import compile_then_time
 from idb_jax import TrainConfig, Trainer, from_preset
 from idb_jax.config import BASELINES
 from idb_jax.keys import seed_keys
@@ -59,11 +60,10 @@ def prepare(cfg: TrainConfig, iterations: int) -> Prepared:
 
     run = jax.jit(jax.vmap(run))
     state = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-    t0 = time.perf_counter()
-    state, metrics = jax.block_until_ready(run(state))
-    compile_s = time.perf_counter() - t0
+    first = compile_then_time(run, state, repeats=0)
+    state, metrics = first.first
     steps = float(np.sum(metrics["env_steps"]))
-    return Prepared(run, state, compile_s, steps, getattr(trainer.env, "physics", None))
+    return Prepared(run, state, first.compile_s, steps, getattr(trainer.env, "physics", None))
 
 
 def time_once(p: Prepared) -> tuple[Prepared, float]:

@@ -70,17 +70,24 @@ def test_multi_update_touches_only_the_networks_of_the_batch(steps):
         assert not np.array_equal(first_kernel(got.params), first_kernel(own.params))
 
 
+def values_ignore_the_past(step, state, batch, t0: int) -> np.ndarray:
+    """The values of ``batch``, after checking that the inputs before ``t0`` move no value
+    from ``t0`` on and do move the value at ``t0 - 1``."""
+    v = np.asarray(step(state, batch)[0])
+    past = batch._replace(input_features=batch.input_features.at[:, :t0].add(1.0))
+    v_past = np.asarray(step(state, past)[0])
+    assert_same(v_past[..., t0:], v[..., t0:])  # z_{<t0} is in no value at t >= t0
+    assert np.all(np.abs(v_past[..., t0 - 1] - v[..., t0 - 1]) > 1e-6)  # but it is at t0 - 1
+    return v
+
+
 # --- 6. lstm --------------------------------------------------------------------------------------
 def test_lstm_value_at_t_reads_only_inputs_from_t_on(steps):
     lstm, step = steps("lstm")
     state = compiled_init(lstm, 17, spec_of("grid_world_1d"))
     batch = random_batch(18)
     t0 = 6
-    v = np.asarray(step(state, batch)[0])
-    past = batch._replace(input_features=batch.input_features.at[:, :t0].add(1.0))
-    v_past = np.asarray(step(state, past)[0])
-    assert_same(v_past[..., t0:], v[..., t0:])  # z_{<t0} is in no value at t >= t0
-    assert np.all(np.abs(v_past[..., t0 - 1] - v[..., t0 - 1]) > 1e-6)  # but it is at t0 - 1
+    v = values_ignore_the_past(step, state, batch, t0)
     future = batch._replace(input_features=batch.input_features.at[:, t0].add(1.0))
     v_future = np.asarray(step(state, future)[0])
     assert_same(v_future[..., t0 + 1 :], v[..., t0 + 1 :])
@@ -105,11 +112,7 @@ def test_future_value_at_t_reads_only_its_obs_and_inputs_from_t_on(steps):
     state = compiled_init(future, 19, spec_of("grid_world_1d"))
     batch = random_batch(20)
     t0 = 6
-    v = np.asarray(step(state, batch)[0])
-    past = batch._replace(input_features=batch.input_features.at[:, :t0].add(1.0))
-    v_past = np.asarray(step(state, past)[0])
-    assert_same(v_past[..., t0:], v[..., t0:])  # z_{<t0} is in no value at t >= t0
-    assert np.all(np.abs(v_past[..., t0 - 1] - v[..., t0 - 1]) > 1e-6)  # but it is at t0 - 1
+    v = values_ignore_the_past(step, state, batch, t0)
     for u in (t0, t0 + 3):  # an input at t0 or later moves the value at t0
         later = batch._replace(input_features=batch.input_features.at[:, u].add(1.0))
         v_later = np.asarray(step(state, later)[0])
