@@ -246,6 +246,13 @@ def main(argv: list[str] | None = None) -> dict:
         default=64,
         help="also run each larger batch as lax.map over vmaps of this many envs (0: never)",
     )
+    p.add_argument(
+        "--abr-window",
+        type=int,
+        default=None,
+        help="abr: samples the trace clock reads from its cursor before it searches "
+        "(envs.abr.clock.WINDOW; 0: the binary searches alone)",
+    )
     p.add_argument("--against", default=None, help="another module file of the env's class")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per batch size")
     p.add_argument("--max-seconds", type=float, default=20.0, help="timed runs stop after this")
@@ -255,6 +262,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = p.parse_args(argv)
 
+    if args.abr_window is not None:
+        if args.env != "abr":
+            p.error(f"--abr-window is for --env abr, not --env {args.env}")
+        if args.abr_window < 0:
+            p.error(f"--abr-window is a count of samples, >= 0; got {args.abr_window}")
+        from envs.abr import clock
+
+        clock.WINDOW = args.abr_window  # read when the rollouts are traced, below
     bench = BENCHES[args.env]
     overrides = {} if args.episode_length is None else {bench.length_param: args.episode_length}
     overrides |= args.env_kwargs
